@@ -1,0 +1,126 @@
+"""The `m23d` command line: register, info, export, train, eval, data, bench."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from m23d.cli.common import fail, user_errors
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Register camera images to point clouds (M23D).")
+
+
+def _parse_distortion(text: Optional[str]):
+    if text is None:
+        return None
+    import numpy as np
+
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise fail(f"--distortion must be numbers like 'k1,k2,p1,p2[,k3]', got {text!r}") from None
+    if len(values) not in (4, 5, 8, 12, 14):
+        raise fail(f"--distortion takes 4, 5, 8, 12 or 14 OpenCV coefficients, got {len(values)}")
+    return np.asarray(values, dtype=np.float64)
+
+
+@app.command()
+@user_errors
+def register(
+    image: Path = typer.Argument(..., help="Image file (png/jpg)."),
+    cloud: Path = typer.Argument(..., help="Point cloud (ply, pcd, xyz, npy), metres."),
+    intrinsics: Path = typer.Option(..., "--intrinsics", "-k", help="3x3 K as text, or an Open3D camera JSON."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="m23d ONNX model (default: the bundled one)."),
+    depth: Optional[Path] = typer.Option(None, "--depth", help="Optional depth PNG of the image."),
+    depth_scale: float = typer.Option(1000.0, "--depth-scale", help="Depth units per metre (1000 = mm)."),
+    distortion: Optional[str] = typer.Option(None, "--distortion", help="OpenCV distortion coefficients 'k1,k2,p1,p2[,k3]'."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the JSON result here."),
+    overlay: Optional[Path] = typer.Option(None, "--overlay", help="Write a picture of the reprojected cloud here."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="ONNX Runtime intra-op threads."),
+    seed: int = typer.Option(0, "--seed", help="RANSAC seed."),
+) -> None:
+    """Estimate the camera pose T_cam_from_cloud of IMAGE in the frame of CLOUD; prints JSON."""
+    from m23d_infer import Registrar
+    from m23d_infer.io.readers import read_cloud, read_depth, read_image, read_intrinsics
+
+    img = read_image(image)
+    pts = read_cloud(cloud)
+    K = read_intrinsics(intrinsics)
+    dep = read_depth(depth, depth_scale) if depth is not None else None
+    registrar = Registrar(model=model, num_threads=threads, seed=seed)
+    result = registrar.register(img, pts, K, depth=dep, dist=_parse_distortion(distortion))
+    text = json.dumps(result.to_dict(), indent=2)
+    typer.echo(text)
+    if json_out is not None:
+        _write_text(json_out, text + "\n")
+    if overlay is not None:
+        import cv2
+
+        from m23d_infer.overlay import draw_overlay
+
+        picture = draw_overlay(img, pts, K, result)
+        if not cv2.imwrite(str(overlay), picture[:, :, ::-1]):
+            raise fail(f"could not write the overlay to {overlay} (unknown extension or unwritable folder)")
+    if not result.success:
+        raise typer.Exit(code=1)
+
+
+@app.command()
+@user_errors
+def info(model: Path = typer.Argument(..., help="m23d ONNX model.")) -> None:
+    """Print an m23d ONNX model's metadata (config, neighbour limits, provenance) as JSON."""
+    from m23d_infer.graph import read_model_info
+
+    meta = read_model_info(model)
+    typer.echo(
+        json.dumps(
+            {
+                "path": str(meta.path),
+                "format_version": meta.format_version,
+                "config": meta.config.to_dict(),
+                "neighbor_limits": list(meta.neighbor_limits),
+                "provenance": meta.provenance,
+                "metadata_keys": sorted(meta.metadata),
+            },
+            indent=2,
+        )
+    )
+
+
+def _write_text(path: Path, text: str) -> None:
+    try:
+        path.write_text(text)
+    except OSError as exc:
+        raise fail(f"could not write {path}: {exc.strerror}") from None
+
+
+def _register_optional_commands() -> None:
+    """Commands of the other areas, each defined in its own module."""
+    import importlib
+
+    for module, attr, name in (
+        ("m23d.cli.export_cmd", "export", "export"),
+        ("m23d.cli.train_cmd", "train", "train"),
+        ("m23d.cli.eval_cmd", "eval_command", "eval"),
+        ("m23d.cli.bench_cmd", "bench", "bench"),
+    ):
+        try:
+            fn = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError):
+            continue
+        app.command(name=name)(fn)
+    try:
+        from m23d.cli.data_cmds import data_app
+
+        app.add_typer(data_app, name="data", help="Synthetic data, pair preparation, the synth-v1 benchmark.")
+    except ImportError:
+        pass
+
+
+_register_optional_commands()
+
+
+def main() -> None:
+    app()

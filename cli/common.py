@@ -1,0 +1,37 @@
+"""Shared CLI plumbing: one-line errors with exit code 2 for the library's own errors."""
+from __future__ import annotations
+
+import functools
+import sys
+
+import typer
+
+from m23d_infer.errors import M23DError
+
+#: Exit code of a command that stopped on a user error.
+USER_ERROR_EXIT = 2
+
+
+def fail(message: str) -> "typer.Exit":
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code=USER_ERROR_EXIT)
+
+
+def user_errors(fn):
+    """Turn M23DError (and a missing optional dependency) into a one-line message + exit 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except M23DError as exc:
+            raise fail(str(exc)) from None
+        except ModuleNotFoundError as exc:
+            if exc.name in ("torch", "onnx", "skimage"):
+                raise fail(f"this command needs {exc.name}: pip install 'm23d[train]' (after `pip install torch==2.13.0`)") from None
+            raise
+        except KeyboardInterrupt:
+            typer.echo("interrupted", err=True)
+            sys.exit(130)
+
+    return wrapper

@@ -1,0 +1,249 @@
+"""The one configuration of the M23D matcher.
+
+Every size, radius and threshold that matters lives here, once. The config is a
+tree of frozen dataclasses; ``to_dict``/``from_dict`` turn it into plain JSON-able
+dicts that are stored in checkpoints and in the ONNX ``metadata_props``. Training,
+export and the runtime all read the same object, never a number of their own.
+
+Units: metres for lengths in 3-D, pixels for lengths in the image.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from m23d_infer.errors import ConfigError
+
+#: Version of the checkpoint dict layout and of the ONNX metadata keys.
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ImageBackboneConfig:
+    """ResNet + FPN image encoder (GroupNorm, LeakyReLU(0.2))."""
+
+    stem_dim: int = 128  # channels after the 7x7 stride-2 stem (1/2 resolution)
+    stage_dims: tuple[int, ...] = (128, 256, 512)  # widths at 1/2, 1/4, 1/8
+    blocks_per_stage: int = 2  # BasicBlocks per stage (first of stages 2.. is strided)
+    coarse_dim: int = 512  # FPN output at 1/8 (input to the transformer tokens)
+    fine_dim: int = 128  # FPN output at full resolution (fine descriptors)
+    max_groups: int = 32  # GroupNorm: at most this many groups ...
+    min_group_channels: int = 8  # ... and at least this many channels per group
+    negative_slope: float = 0.2  # LeakyReLU slope
+
+
+@dataclass(frozen=True)
+class PointBackboneConfig:
+    """KPFCNN point encoder/decoder and the grid pyramid it runs on."""
+
+    voxel_size: float = 0.025  # stage-0 voxel (m); stage i uses voxel_size * 2**i
+    num_stages: int = 4
+    radius_factor: float = 2.5  # search radius of stage i = radius_factor * voxel_i
+    sigma_factor: float = 0.8  # KPConv sigma = sigma_factor * radius
+    kernel_size: int = 15  # kernel points (one at the centre)
+    input_dim: int = 1  # input feature = ones(N0, 1)
+    init_dim: int = 64  # width of the first KPConv
+    stage_dims: tuple[int, ...] = (128, 256, 512, 1024)  # output width per stage
+    decoder_dims: tuple[int, ...] = (512, 256, 128)  # decoder widths, coarse to fine
+    fine_dim: int = 128  # final Linear (fine point descriptors)
+    max_groups: int = 32
+    negative_slope: float = 0.2
+    kernel_seed: int = 42  # seed of the kernel-point layout (the layout is stored in weights)
+    neighbor_limit_cap: int = 64  # calibrated neighbour limits (80th percentile of counts) are capped here
+
+    def voxel_sizes(self) -> tuple[float, ...]:
+        """Voxel edge (m) per stage; stage 0 is the input voxelisation."""
+        return tuple(self.voxel_size * 2**i for i in range(self.num_stages))
+
+    def radii(self) -> tuple[float, ...]:
+        """Neighbour search radius (m) per stage."""
+        return tuple(self.radius_factor * v for v in self.voxel_sizes())
+
+    def sigmas(self) -> tuple[float, ...]:
+        """KPConv influence distance (m) per stage."""
+        return tuple(self.sigma_factor * r for r in self.radii())
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    """Self/cross transformer over the coarse tokens."""
+
+    d_model: int = 256
+    num_heads: int = 4
+    ffn_dim: int = 512
+    blocks: tuple[str, ...] = ("self", "cross", "self", "cross", "self", "cross")
+    pe_frequencies: int = 10  # Fourier encoding with frequencies 2^0 .. 2^(L-1)
+    coarse_dim: int = 256  # output Linear (coarse descriptors)
+
+
+@dataclass(frozen=True)
+class PatchConfig:
+    """Image and point patches (the coarse nodes)."""
+
+    cell_px: int = 20  # finest image-node cell (px); levels use cell_px * 2**l
+    image_levels: int = 3  # image patch pyramid levels (two stride-2 blocks on top)
+    pixel_stride: int = 2  # a patch keeps every pixel_stride-th pixel (fine map stride)
+    max_points_per_node: int = 128  # a point node keeps at most this many nearest points
+    min_points_per_node: int = 5  # a point node is valid with more points than this
+    max_depth: float = 6.0  # with depth, an image node is valid if some 0 < z <= max_depth
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Coarse/fine matching and PnP settings used at inference."""
+
+    coarse_topk: int = 3  # mutual top-k between image and point nodes
+    coarse_max_distance: float = 0.75  # keep coarse pairs with sqrt(2-2cos) <= this
+    coarse_min_pairs: int = 96  # if fewer pass, take this many best
+    fine_topk: int = 1  # mutual top-k inside a patch pair
+    fine_min_score: float = 0.75  # keep fine pairs with 0.5*(cos+1) > this
+    pnp_reprojection_px: float = 8.0  # RANSAC inlier threshold
+    pnp_iterations: int = 50000
+    pnp_confidence: float = 0.99999
+    pnp_method: str = "usac_magsac"  # see m23d_infer.postprocess.pnp
+    min_correspondences: int = 4  # fewer -> registration fails
+    min_inliers: int = 12  # acceptance rule (see Registration.success)
+    min_inlier_ratio: float = 0.0  # acceptance rule
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    """Everything the matcher, its training and its runtime agree on."""
+
+    name: str = "paper"
+    image_height: int = 480  # native input size (px)
+    image_width: int = 640
+    image: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
+    points: PointBackboneConfig = field(default_factory=PointBackboneConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    patches: PatchConfig = field(default_factory=PatchConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+
+    # ---- derived quantities (never stored twice) ----
+    def image_size(self) -> tuple[int, int]:
+        return (self.image_height, self.image_width)
+
+    def image_divisor(self) -> int:
+        """H and W must be multiples of this (coarsest patch cell, and 8 for the CNN)."""
+        c = self.patches.cell_px * 2 ** (self.patches.image_levels - 1)
+        return _lcm(c, 8 * self.patches.pixel_stride)
+
+    def token_grid(self, height: int | None = None, width: int | None = None) -> tuple[int, int]:
+        """Rows, cols of the transformer's image token grid for an image of H x W."""
+        h = self.image_height if height is None else height
+        w = self.image_width if width is None else width
+        return (h // self.patches.cell_px, w // self.patches.cell_px)
+
+    def check_image_size(self, height: int, width: int) -> None:
+        d = self.image_divisor()
+        if height % d or width % d or height <= 0 or width <= 0:
+            raise ConfigError(f"image size {height}x{width} must be positive multiples of {d} for config {self.name!r}")
+
+    # ---- serialisation ----
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "MatcherConfig":
+        try:
+            return _from_dict(cls, d)
+        except (TypeError, KeyError, ValueError) as exc:
+            raise ConfigError(f"not a valid m23d matcher config: {exc}") from exc
+
+    @classmethod
+    def from_json(cls, text: str) -> "MatcherConfig":
+        try:
+            return cls.from_dict(json.loads(text))
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"config is not valid JSON: {exc}") from exc
+
+    def replace(self, **changes: Any) -> "MatcherConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def _lcm(a: int, b: int) -> int:
+    import math
+
+    return a * b // math.gcd(a, b)
+
+
+def _from_dict(cls, d):
+    if not isinstance(d, dict):
+        raise TypeError(f"expected a dict for {cls.__name__}, got {type(d).__name__}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(known)
+    if unknown:
+        raise KeyError(f"unknown keys {sorted(unknown)} in {cls.__name__}")
+    kwargs = {}
+    for name, value in d.items():
+        f = known[name]
+        sub = _SUBCONFIGS.get((cls, name))
+        if sub is not None:
+            kwargs[name] = _from_dict(sub, value)
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+_SUBCONFIGS = {
+    (MatcherConfig, "image"): ImageBackboneConfig,
+    (MatcherConfig, "points"): PointBackboneConfig,
+    (MatcherConfig, "transformer"): TransformerConfig,
+    (MatcherConfig, "patches"): PatchConfig,
+    (MatcherConfig, "matching"): MatchingConfig,
+}
+
+
+def paper_config() -> MatcherConfig:
+    """The published 2D3D-MATR / M23D sizes (~30 M parameters, 480x640)."""
+    return MatcherConfig(name="paper")
+
+
+def small_config() -> MatcherConfig:
+    """A CPU-trainable size: 240x320 input, narrower widths, 4 transformer blocks."""
+    return MatcherConfig(
+        name="small",
+        image_height=240,
+        image_width=320,
+        image=ImageBackboneConfig(stem_dim=32, stage_dims=(32, 64, 128), coarse_dim=128, fine_dim=64),
+        points=PointBackboneConfig(
+            init_dim=32, stage_dims=(64, 128, 256, 512), decoder_dims=(256, 128, 64), fine_dim=64
+        ),
+        transformer=TransformerConfig(
+            d_model=128, num_heads=4, ffn_dim=256, blocks=("self", "cross", "self", "cross"), coarse_dim=128
+        ),
+        patches=PatchConfig(cell_px=20),
+    )
+
+
+def tiny_config() -> MatcherConfig:
+    """A very small size for unit tests only (fast to build, export and run)."""
+    return MatcherConfig(
+        name="tiny",
+        image_height=160,
+        image_width=160,
+        image=ImageBackboneConfig(stem_dim=8, stage_dims=(8, 16, 16), coarse_dim=16, fine_dim=8),
+        points=PointBackboneConfig(
+            init_dim=8, stage_dims=(8, 16, 16, 32), decoder_dims=(16, 16, 8), fine_dim=8, max_groups=4
+        ),
+        transformer=TransformerConfig(d_model=16, num_heads=2, ffn_dim=32, blocks=("self", "cross"), coarse_dim=16),
+        patches=PatchConfig(cell_px=20),
+    )
+
+
+PRESETS = {"paper": paper_config, "small": small_config, "tiny": tiny_config}
+
+
+def get_config(name: str) -> MatcherConfig:
+    """Return a preset by name ('paper', 'small', 'tiny')."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ConfigError(f"unknown config {name!r}; choose one of {sorted(PRESETS)}") from None

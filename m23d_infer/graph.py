@@ -1,0 +1,129 @@
+"""The ONNX matcher graph: loading, metadata validation and running it with ONNX Runtime."""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from m23d_infer import graph_io
+from m23d_infer.config import FORMAT_VERSION, MatcherConfig
+from m23d_infer.errors import ConfigError, InputFileError, ModelFormatError
+
+#: Where the bundled default model lives inside the package.
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "m23d_small.onnx"
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What an m23d ONNX file says about itself (its ``metadata_props``)."""
+
+    path: Path
+    config: MatcherConfig
+    neighbor_limits: tuple[int, ...]
+    format_version: int
+    provenance: dict[str, Any] = field(default_factory=dict)
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+def parse_metadata(metadata: Mapping[str, str], path: Path) -> ModelInfo:
+    """Validate an ONNX file's m23d metadata; raise ModelFormatError naming what is wrong."""
+    if graph_io.META_FORMAT not in metadata:
+        raise ModelFormatError(
+            f"{path} is an ONNX file without m23d metadata (no {graph_io.META_FORMAT!r} key): "
+            "export the model with `m23d export CKPT`"
+        )
+    try:
+        version = int(metadata[graph_io.META_FORMAT])
+    except ValueError:
+        raise ModelFormatError(f"{path}: format version {metadata[graph_io.META_FORMAT]!r} is not an integer") from None
+    if version != FORMAT_VERSION:
+        raise ModelFormatError(
+            f"{path} has m23d format version {version}; this m23d reads version {FORMAT_VERSION}: "
+            "re-export the checkpoint with this version of `m23d export`"
+        )
+    for key in (graph_io.META_CONFIG, graph_io.META_NEIGHBOR_LIMITS):
+        if key not in metadata:
+            raise ModelFormatError(f"{path}: metadata key {key!r} is missing; re-export the model")
+    try:
+        config = MatcherConfig.from_json(metadata[graph_io.META_CONFIG])
+    except ConfigError as exc:
+        raise ModelFormatError(f"{path}: {exc}") from None
+    try:
+        limits = tuple(int(k) for k in json.loads(metadata[graph_io.META_NEIGHBOR_LIMITS]))
+        provenance = json.loads(metadata.get(graph_io.META_PROVENANCE, "{}"))
+    except (ValueError, TypeError):
+        raise ModelFormatError(f"{path}: neighbour limits / provenance metadata are not valid JSON") from None
+    if len(limits) != config.points.num_stages or min(limits) <= 0:
+        raise ModelFormatError(
+            f"{path}: {len(limits)} neighbour limits {limits} for {config.points.num_stages} stages; re-export the model"
+        )
+    return ModelInfo(path, config, limits, version, provenance, dict(metadata))
+
+
+def available_providers(requested: Sequence[str] | None = None) -> list[str]:
+    """Execution providers to use: the requested ones that exist, else TensorRT/CUDA when present, then CPU."""
+    import onnxruntime as ort
+
+    have = ort.get_available_providers()
+    if requested:
+        missing = [p for p in requested if p not in have]
+        if missing:
+            raise ConfigError(f"execution providers {missing} are not available; available: {have}")
+        return list(requested)
+    preferred = ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+    return [p for p in preferred if p in have] or have
+
+
+class MatcherGraph:
+    """An ONNX Runtime session over an exported m23d matcher.
+
+    Thread-safe: ONNX Runtime's ``InferenceSession.run`` may be called from several threads.
+    """
+
+    def __init__(self, path: str | os.PathLike, providers: Sequence[str] | None = None, num_threads: int | None = None):
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise InputFileError(f"model file {path} does not exist")
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # The arena keeps peak buffers alive between calls; without it memory returns to the OS (PLATFORM.md).
+        options.enable_cpu_mem_arena = False
+        options.log_severity_level = 3
+        if num_threads is not None:
+            if num_threads < 1:
+                raise ConfigError(f"num_threads must be >= 1, got {num_threads}")
+            options.intra_op_num_threads = int(num_threads)
+            options.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), sess_options=options, providers=available_providers(providers))
+        except Exception as exc:  # ORT raises its own untyped errors for corrupt files
+            raise ModelFormatError(f"{path} is not a loadable ONNX model ({type(exc).__name__}: {str(exc)[:200]})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.info = parse_metadata(meta, path)
+        expected = graph_io.input_names(self.info.config.points.num_stages)
+        got = [i.name for i in self.session.get_inputs()]
+        if got != expected:
+            raise ModelFormatError(f"{path}: graph inputs {got} differ from the m23d layout {expected}")
+        outs = [o.name for o in self.session.get_outputs()]
+        if tuple(outs) != graph_io.OUTPUT_NAMES:
+            raise ModelFormatError(f"{path}: graph outputs {outs} differ from {list(graph_io.OUTPUT_NAMES)}")
+
+    @property
+    def providers(self) -> list[str]:
+        return self.session.get_providers()
+
+    def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run the graph. ``inputs``: name -> array per graph_io; returns name -> array for OUTPUT_NAMES."""
+        outputs = self.session.run(list(graph_io.OUTPUT_NAMES), dict(inputs))
+        return dict(zip(graph_io.OUTPUT_NAMES, outputs))
+
+
+def read_model_info(path: str | os.PathLike) -> ModelInfo:
+    """Read and validate an m23d ONNX file's metadata (loads it on the CPU provider)."""
+    return MatcherGraph(path, providers=["CPUExecutionProvider"], num_threads=1).info

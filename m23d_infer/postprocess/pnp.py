@@ -1,0 +1,201 @@
+"""Pose from pixel-point correspondences: PnP + RANSAC (OpenCV), then Levenberg-Marquardt on the inliers.
+
+Method (``MatchingConfig.pnp_method``), chosen by ``bench/bench_pnp.py`` (2,000
+synthetic correspondences, 1 px noise, 70/80/90 % outliers): ``"usac_magsac"``
+(OpenCV USAC, MAGSAC++ score, sigma-consensus local optimisation) had no
+failures at 90 % outliers and was the fastest; classic RANSAC with
+P3P/AP3P/EPnP/ITERATIVE/SQPnP minimal solvers is kept selectable for comparison.
+
+Determinism: the same inputs and seed give the same pose.
+* USAC methods take the seed through ``UsacParams.randomGeneratorState``
+  (per call, no global state: thread-safe).
+* OpenCV's classic ``solvePnPRansac`` seeds its own RNG with a fixed constant
+  on every call, so it is deterministic too, but ``seed`` has no effect on it.
+  Nothing here calls ``cv2.setRNGSeed`` (that would be process-global, not thread-safe).
+
+Frames: ``R``, ``t`` map cloud points into the camera frame (x_cam = R p + t).
+Pixels: OpenCV convention, (u, v) integer = pixel centre, in the frame of K.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from m23d_infer.config import MatchingConfig
+from m23d_infer.errors import ConfigError
+
+__all__ = ["PnPResult", "solve_pnp", "PNP_METHODS", "reprojection_errors"]
+
+_USAC = {
+    "usac_magsac": (cv2.SCORE_METHOD_MAGSAC, cv2.LOCAL_OPTIM_SIGMA),
+    "usac_default": (cv2.SCORE_METHOD_MSAC, cv2.LOCAL_OPTIM_INNER_AND_ITER_LO),
+    "usac_accurate": (cv2.SCORE_METHOD_MSAC, cv2.LOCAL_OPTIM_GC),
+}
+_CLASSIC = {
+    "p3p": cv2.SOLVEPNP_P3P,
+    "ap3p": cv2.SOLVEPNP_AP3P,
+    "epnp": cv2.SOLVEPNP_EPNP,
+    "iterative": cv2.SOLVEPNP_ITERATIVE,
+    "sqpnp": cv2.SOLVEPNP_SQPNP,
+}
+#: Names accepted by ``MatchingConfig.pnp_method``.
+PNP_METHODS = tuple(_USAC) + tuple(_CLASSIC)
+_LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-10)
+
+
+@dataclass
+class PnPResult:
+    """Outcome of ``solve_pnp``.
+
+    Attributes:
+        R: (3, 3) rotation cloud -> camera (identity when failed).
+        t: (3,) translation (m) (zeros when failed).
+        inliers: (K,) bool, reprojection error < threshold under the final pose
+            and in front of the camera.
+        success: a pose with at least ``min_correspondences`` inliers was found.
+        reason: why it failed ("" on success).
+        method: the RANSAC variant used.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    success: bool
+    reason: str = ""
+    method: str = ""
+    num_iterations: int = field(default=0, repr=False)
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+    @property
+    def T_cam_from_cloud(self) -> np.ndarray:
+        """(4, 4) rigid transform, x_cam = R p + t."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.t
+        return T
+
+
+def _fail(n: int, reason: str, method: str) -> PnPResult:
+    return PnPResult(np.eye(3), np.zeros(3), np.zeros(n, bool), False, reason, method)
+
+
+def reprojection_errors(pixels, points, K, dist, R, t) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) pixel reprojection errors and (K,) camera-frame depths of ``points`` under (R, t)."""
+    pts = np.asarray(points, np.float64)
+    z = pts @ np.asarray(R)[2] + t[2]
+    rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
+    proj, _ = cv2.projectPoints(pts, rvec, np.asarray(t, np.float64), np.asarray(K, np.float64), dist)
+    return np.linalg.norm(proj.reshape(-1, 2) - np.asarray(pixels, np.float64), axis=1), z
+
+
+def _degenerate(pixels: np.ndarray, points: np.ndarray) -> str:
+    if not (np.isfinite(pixels).all() and np.isfinite(points).all()):
+        return "correspondences contain NaN or Inf"
+    c = points - points.mean(0)
+    sv = np.linalg.svd(c, compute_uv=False)
+    scale = max(sv[0], 1e-12)
+    if sv[0] < 1e-9 or sv[1] < 1e-6 * scale:
+        return "the 3-D points are (nearly) identical or collinear"
+    if np.ptp(pixels, axis=0).max() < 1e-6:
+        return "all pixels are identical"
+    return ""
+
+
+def _ransac(method, obj, img, K, dist, cfg: MatchingConfig, seed: int):
+    """One RANSAC call; returns (ok, rvec, tvec, inlier index array)."""
+    if method in _USAC:
+        score, lo = _USAC[method]
+        p = cv2.UsacParams()
+        p.threshold = float(cfg.pnp_reprojection_px)
+        p.confidence = float(cfg.pnp_confidence)
+        p.maxIterations = int(cfg.pnp_iterations)
+        p.score = score
+        p.loMethod = lo
+        p.sampler = cv2.SAMPLING_UNIFORM
+        p.isParallel = False
+        p.randomGeneratorState = int(seed) & 0x7FFFFFFF
+        ok, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, dist, params=p)
+    else:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj, img, K, dist,
+            iterationsCount=int(cfg.pnp_iterations),
+            reprojectionError=float(cfg.pnp_reprojection_px),
+            confidence=float(cfg.pnp_confidence),
+            flags=_CLASSIC[method],
+        )
+    return bool(ok), rvec, tvec, (np.zeros(0, np.int64) if inl is None else np.asarray(inl).reshape(-1))
+
+
+def solve_pnp(
+    pixels: np.ndarray,
+    points: np.ndarray,
+    K: np.ndarray,
+    dist: np.ndarray | None,
+    cfg: MatchingConfig,
+    seed: int = 0,
+    method: str | None = None,
+) -> PnPResult:
+    """Estimate the camera pose from 2-D/3-D correspondences.
+
+    Args:
+        pixels: (K, 2) pixel coordinates (u, v) in the image that ``K`` describes.
+        points: (K, 3) cloud points (m), same order.
+        K: (3, 3) intrinsics.
+        dist: OpenCV distortion coefficients or None (no distortion).
+        cfg: ``pnp_method``, ``pnp_reprojection_px``, ``pnp_iterations``,
+            ``pnp_confidence``, ``min_correspondences``.
+        seed: RANSAC seed (USAC methods; see the module docstring).
+        method: overrides ``cfg.pnp_method`` (benchmarks).
+
+    Returns:
+        PnPResult; never raises for bad correspondences (success False with a reason).
+
+    Raises:
+        ConfigError: unknown method.
+    """
+    method = method or cfg.pnp_method
+    if method not in PNP_METHODS:
+        raise ConfigError(f"unknown pnp_method {method!r}; choose one of {PNP_METHODS}")
+    img = np.ascontiguousarray(np.asarray(pixels, np.float64).reshape(-1, 2))
+    obj = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
+    n = len(img)
+    if len(obj) != n:
+        return _fail(max(n, len(obj)), f"{n} pixels but {len(obj)} points", method)
+    need = max(int(cfg.min_correspondences), 4)
+    if n < need:
+        return _fail(n, f"{n} correspondences; at least {need} are needed", method)
+    bad = _degenerate(img, obj)
+    if bad:
+        return _fail(n, bad, method)
+    Kd = np.asarray(K, np.float64).reshape(3, 3)
+    dd = np.zeros(5) if dist is None else np.asarray(dist, np.float64).reshape(-1)
+    thr = float(cfg.pnp_reprojection_px)
+    try:
+        ok, rvec, tvec, _ = _ransac(method, obj, img, Kd, dd, cfg, seed)
+        if not ok or rvec is None or not np.isfinite(rvec).all() or not np.isfinite(tvec).all():
+            return _fail(n, "RANSAC found no pose consistent with the correspondences", method)
+        R, _ = cv2.Rodrigues(rvec)
+        t = tvec.reshape(3)
+        for _ in range(2):  # refine on the inliers, re-select inliers, refine again
+            err, z = reprojection_errors(img, obj, Kd, dd, R, t)
+            inl = (err < thr) & (z > 0)
+            if inl.sum() < need:
+                break
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], Kd, dd, cv2.Rodrigues(R)[0],
+                                              t.reshape(3, 1).copy(), _LM_CRITERIA)
+            R, _ = cv2.Rodrigues(rvec)
+            t = tvec.reshape(3)
+        err, z = reprojection_errors(img, obj, Kd, dd, R, t)
+        inl = (err < thr) & (z > 0)
+    except cv2.error as exc:
+        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown"
+        return _fail(n, f"OpenCV could not solve PnP: {msg}", method)
+    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+        return _fail(n, "the refined pose is not finite", method)
+    if inl.sum() < need:
+        return PnPResult(R, t, inl, False, f"only {int(inl.sum())} inliers; at least {need} are needed", method)
+    return PnPResult(R, t, inl, True, "", method)

@@ -1,0 +1,66 @@
+"""The result of one registration."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class Registration:
+    """A camera pose estimated from an image and a cloud.
+
+    Attributes:
+        T_cam_from_cloud: (4, 4) float64, maps cloud points (cloud frame, m) into the camera
+            frame: x_cam = R @ p + t. Identity when ``success`` is False and no pose was found.
+        R, t: (3, 3) and (3,) views of the same transform.
+        pixels: (K, 2) float64 (u, v) correspondences in the *input* image's pixel coordinates.
+        points: (K, 3) float32 their 3-D points in the cloud frame (m).
+        scores: (K,) fine matching scores in [0, 1].
+        inliers: (K,) bool, RANSAC inliers of the final pose.
+        success: True only when a pose passed the acceptance rule; see ``reason`` otherwise.
+        reason: why registration failed ("" on success).
+        confidence: in [0, 1], from the inlier support (higher = more trustworthy).
+        timings: seconds per stage: ``preprocess``, ``graph``, ``postprocess``, ``pnp``,
+            ``total`` and finer entries (``image``, ``voxel``, ``pyramid``, ``partition``,
+            ``coarse``, ``fine``).
+    """
+
+    T_cam_from_cloud: np.ndarray
+    pixels: np.ndarray
+    points: np.ndarray
+    scores: np.ndarray
+    inliers: np.ndarray
+    success: bool
+    reason: str = ""
+    confidence: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def R(self) -> np.ndarray:
+        return self.T_cam_from_cloud[:3, :3]
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.T_cam_from_cloud[:3, 3]
+
+    @property
+    def num_correspondences(self) -> int:
+        return int(len(self.pixels))
+
+    @property
+    def num_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON summary printed by ``m23d register``."""
+        return {
+            "success": bool(self.success),
+            "reason": self.reason,
+            "T_cam_from_cloud": np.asarray(self.T_cam_from_cloud, dtype=float).tolist(),
+            "num_correspondences": self.num_correspondences,
+            "num_inliers": self.num_inliers,
+            "confidence": float(self.confidence),
+            "timings": {k: float(v) for k, v in self.timings.items()},
+        }

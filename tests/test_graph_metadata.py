@@ -1,0 +1,82 @@
+"""The runtime refuses ONNX files that are not m23d models, with a message that says why."""
+import json
+
+import pytest
+
+onnx = pytest.importorskip("onnx")
+from onnx import TensorProto, helper
+
+from m23d_infer import graph_io
+from m23d_infer.config import FORMAT_VERSION, tiny_config
+from m23d_infer.errors import InputFileError, ModelFormatError
+from m23d_infer.graph import MatcherGraph, parse_metadata
+
+
+def _identity_model(path, metadata=None):
+    node = helper.make_node("Identity", ["x"], ["y"])
+    graph = helper.make_graph(
+        [node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    for k, v in (metadata or {}).items():
+        model.metadata_props.add(key=k, value=v)
+    onnx.save(model, str(path))
+    return path
+
+
+def _good_meta(**over):
+    cfg = tiny_config()
+    meta = {
+        graph_io.META_FORMAT: str(FORMAT_VERSION),
+        graph_io.META_CONFIG: cfg.to_json(),
+        graph_io.META_NEIGHBOR_LIMITS: json.dumps([10, 10, 10, 10]),
+    }
+    meta.update(over)
+    return meta
+
+
+def test_parse_good_metadata(tmp_path):
+    info = parse_metadata(_good_meta(), tmp_path / "m.onnx")
+    assert info.config == tiny_config() and info.neighbor_limits == (10, 10, 10, 10)
+
+
+def test_missing_model_file(tmp_path):
+    with pytest.raises(InputFileError, match="does not exist"):
+        MatcherGraph(tmp_path / "nope.onnx")
+
+
+def test_corrupt_onnx_file(tmp_path):
+    p = tmp_path / "bad.onnx"
+    p.write_bytes(b"\x08\x07garbage" * 100)
+    with pytest.raises(ModelFormatError, match="not a loadable ONNX model"):
+        MatcherGraph(p)
+
+
+def test_onnx_file_of_another_model(tmp_path):
+    with pytest.raises(ModelFormatError, match="without m23d metadata"):
+        MatcherGraph(_identity_model(tmp_path / "other.onnx"))
+
+
+def test_unknown_format_version(tmp_path):
+    p = _identity_model(tmp_path / "v99.onnx", _good_meta(**{graph_io.META_FORMAT: "99"}))
+    with pytest.raises(ModelFormatError, match="format version 99"):
+        MatcherGraph(p)
+
+
+def test_m23d_metadata_on_a_graph_with_other_inputs(tmp_path):
+    with pytest.raises(ModelFormatError, match="graph inputs"):
+        MatcherGraph(_identity_model(tmp_path / "m.onnx", _good_meta()))
+
+
+@pytest.mark.parametrize(
+    "over, match",
+    [
+        ({graph_io.META_CONFIG: "{"}, "not valid JSON"),
+        ({graph_io.META_NEIGHBOR_LIMITS: "[1, 2]"}, "neighbour limits"),
+        ({graph_io.META_NEIGHBOR_LIMITS: "oops"}, "not valid JSON"),
+    ],
+)
+def test_broken_metadata_values(tmp_path, over, match):
+    with pytest.raises(ModelFormatError, match=match):
+        parse_metadata(_good_meta(**over), tmp_path / "m.onnx")

@@ -1,6 +1,6 @@
 """PnP + RANSAC variants on synthetic correspondences (the measurement behind MatchingConfig.pnp_method).
 
-    python bench/bench_pnp.py [--trials 10] [--n 2000] [--methods usac_magsac,p3p,...]
+    python bench/bench_pnp.py [--trials 10] [--n 2000] [--iterations N] [--methods usac_magsac,p3p,...]
 
 Scene: 640x480 camera, K fx=fy=525; points 1.5-6 m in front of a random pose;
 inliers = projections + 1 px Gaussian noise, outliers = random pixels paired
@@ -58,9 +58,12 @@ def main():
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--ratios", default="0.7,0.8,0.9")
+    ap.add_argument("--iterations", type=int, default=None, help="override MatchingConfig.pnp_iterations")
     ap.add_argument("--methods", default="usac_magsac,usac_default,usac_accurate,p3p,ap3p,epnp,iterative,sqpnp")
     args = ap.parse_args()
     cfg = MatchingConfig()
+    if args.iterations:
+        cfg = MatchingConfig(pnp_iterations=args.iterations)
     ratios = [float(r) for r in args.ratios.split(",")]
     methods = [m for m in args.methods.split(",") if m in PNP_METHODS]
     print(f"n={args.n}, trials={args.trials}, thr={cfg.pnp_reprojection_px}px, iters={cfg.pnp_iterations}, "

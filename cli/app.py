@@ -96,30 +96,22 @@ def _write_text(path: Path, text: str) -> None:
         raise fail(f"could not write {path}: {exc.strerror}") from None
 
 
-def _register_optional_commands() -> None:
-    """Commands of the other areas, each defined in its own module."""
-    import importlib
+def _register_area_commands() -> None:
+    """Commands of the other areas, each defined in its own module (torch is imported inside them)."""
+    from m23d.cli.bench_cmd import bench
+    from m23d.cli.data_cmds import data_app
+    from m23d.cli.eval_cmd import eval_command
+    from m23d.cli.export_cmd import export
+    from m23d.cli.train_cmd import train
 
-    for module, attr, name in (
-        ("m23d.cli.export_cmd", "export", "export"),
-        ("m23d.cli.train_cmd", "train", "train"),
-        ("m23d.cli.eval_cmd", "eval_command", "eval"),
-        ("m23d.cli.bench_cmd", "bench", "bench"),
-    ):
-        try:
-            fn = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError):
-            continue
-        app.command(name=name)(fn)
-    try:
-        from m23d.cli.data_cmds import data_app
-
-        app.add_typer(data_app, name="data", help="Synthetic data, pair preparation, the synth-v1 benchmark.")
-    except ImportError:
-        pass
+    app.command(name="export")(export)
+    app.command(name="train")(train)
+    app.command(name="eval")(eval_command)
+    app.command(name="bench")(bench)
+    app.add_typer(data_app, name="data", help="Synthetic data, pair preparation, the synth-v1 benchmark.")
 
 
-_register_optional_commands()
+_register_area_commands()
 
 
 def main() -> None:

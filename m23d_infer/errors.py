@@ -36,3 +36,7 @@ class DataError(M23DError):
 
 class TrainingError(M23DError):
     """Training cannot start or had to stop (e.g. a loss went NaN)."""
+
+
+class ExportError(M23DError):
+    """Exporting a checkpoint to ONNX failed, or the exported graph disagrees with PyTorch."""

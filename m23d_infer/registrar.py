@@ -138,14 +138,9 @@ class Registrar:
         pixels = np.empty_like(fine.pixels, dtype=np.float64)
         pixels[:, 0] = (fine.pixels[:, 0] + 0.5) / sx - 0.5
         pixels[:, 1] = (fine.pixels[:, 1] + 0.5) / sy - 0.5
-        T = np.eye(4)
-        inliers = np.zeros(len(pixels), dtype=bool)
-        success, reason = False, pnp.reason
-        if pnp.R is not None:
-            T[:3, :3] = pnp.R
-            T[:3, 3] = np.asarray(pnp.t).reshape(3)
-            inliers = np.asarray(pnp.inliers, dtype=bool)
-            success, reason = self._accept(pnp.success, reason, inliers)
+        inliers = np.asarray(pnp.inliers, dtype=bool)
+        success, reason = self._accept(pnp.success, pnp.reason, inliers)
+        T = pnp.T_cam_from_cloud if pnp.success else np.eye(4)
         return Registration(
             T_cam_from_cloud=T,
             pixels=pixels,

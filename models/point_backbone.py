@@ -21,7 +21,8 @@ from m23d_infer.config import PointBackboneConfig
 from .kpconv import KPConv, pad_shadow_features, pad_shadow_points, real_neighbor_mask
 from .layers import PointGroupNorm, UnaryBlock
 
-#: Added to squared distances (m^2) before inverting them in the interpolation.
+#: Squared distances (m^2) are clamped to at least this before inverting them.
+#: (A clamp, not "+ eps": the dynamo exporter's optimizer drops "x + 1e-8" as an add of zero.)
 _INTERP_EPS = 1e-8
 
 
@@ -44,12 +45,12 @@ def interpolate(
         s_points: (N, 3) support points, m.
         neighbor_indices: (M, K) indices into the support, padded with N.
     Returns:
-        (M, C): sum_j w_j f_j / sum_j w_j with w_j = 1 / (|q - p_j|^2 + eps), padding weight 0.
+        (M, C): sum_j w_j f_j / sum_j w_j with w_j = 1 / max(|q - p_j|^2, eps), padding weight 0.
     """
     neighbors = pad_shadow_points(s_points)[neighbor_indices]  # (M, K, 3)
     d2 = torch.sum((neighbors - q_points.unsqueeze(1)) ** 2, dim=-1)  # (M, K)
     real = real_neighbor_mask(neighbor_indices, s_points.shape[0])
-    weights = torch.where(real, 1.0 / (d2 + _INTERP_EPS), torch.zeros_like(d2))
+    weights = torch.where(real, 1.0 / torch.clamp(d2, min=_INTERP_EPS), torch.zeros_like(d2))
     weights = weights / torch.clamp(weights.sum(dim=1, keepdim=True), min=_INTERP_EPS)
     return torch.sum(pad_shadow_features(feats)[neighbor_indices] * weights.unsqueeze(-1), dim=1)
 

@@ -142,3 +142,13 @@ def test_calibrate_neighbor_limits():
     assert max(pyr.calibrate_neighbor_limits(clouds, cfg, cap=3)) == 3
     with pytest.raises(InputShapeError):
         pyr.calibrate_neighbor_limits([], cfg)
+
+
+def test_runtime_numpy_side_imports_no_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys; import m23d_infer.preprocess.pyramid, m23d_infer.preprocess.patches, "
+            "m23d_infer.preprocess.image, m23d_infer.preprocess.validate, m23d_infer.postprocess.matching, "
+            "m23d_infer.postprocess.pnp, m23d_infer.io.readers; assert 'torch' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)

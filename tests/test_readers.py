@@ -25,9 +25,12 @@ def test_image_round_trips(tmp_path, rgb):
     rgba = np.concatenate([rgb, np.full((24, 32, 1), 9, np.uint8)], 2)
     cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
     np.testing.assert_array_equal(rd.read_image(tmp_path / "c.png"), rgba)
-    cv2.imwrite(str(tmp_path / "j.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 100])
+    smooth = np.zeros((24, 32, 3), np.uint8)
+    smooth[..., 0] = 200  # red: BGR/RGB order is visible after JPEG
+    smooth[..., 1] = np.arange(32, dtype=np.uint8)[None] * 4
+    cv2.imwrite(str(tmp_path / "j.jpg"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 100])
     j = rd.read_image(tmp_path / "j.jpg")
-    assert j.shape == rgb.shape and np.abs(j.astype(int) - rgb).mean() < 8
+    assert j.shape == smooth.shape and np.abs(j.astype(int) - smooth).mean() < 4
 
 
 def _palette_png(path):
@@ -126,8 +129,21 @@ def test_cloud_errors(tmp_path):
     with pytest.raises(InputFileError, match="header"):
         rd.read_cloud(tmp_path / "h.ply")
     (tmp_path / "t.ply").write_bytes(data[: len(data) - 300])
-    with pytest.raises(InputFileError, match="t.ply"):
+    with pytest.raises(InputFileError, match="t.ply: PLY file is truncated"):
         rd.read_cloud(tmp_path / "t.ply")
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    o3d.io.write_point_cloud(str(tmp_path / "a.ply"), pc, write_ascii=True)
+    lines = (tmp_path / "a.ply").read_text().splitlines()
+    (tmp_path / "ta.ply").write_text("\n".join(lines[:-10]) + "\n")
+    with pytest.raises(InputFileError, match="truncated"):
+        rd.read_cloud(tmp_path / "ta.ply")
+    np.testing.assert_allclose(rd.read_cloud(tmp_path / "a.ply"), pts, atol=1e-5)
+    for ascii_ in (False, True):
+        o3d.io.write_point_cloud(str(tmp_path / "a.pcd"), pc, write_ascii=ascii_)
+        data = (tmp_path / "a.pcd").read_bytes()
+        (tmp_path / "tp.pcd").write_bytes(data[: len(data) - 300])
+        with pytest.raises(InputFileError, match="tp.pcd"):
+            rd.read_cloud(tmp_path / "tp.pcd")
     np.save(tmp_path / "t.npy", pts)
     (tmp_path / "t2.npy").write_bytes((tmp_path / "t.npy").read_bytes()[:300])
     with pytest.raises(InputFileError, match="npy"):

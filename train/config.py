@@ -49,6 +49,7 @@ class TrainConfig:
     aug_noise: float = 0.0025  # uniform +-noise (m) per coordinate
     calibration_pairs: int = 200  # training clouds used to calibrate the neighbour limits
     max_val_pairs: int | None = None  # cap the per-epoch validation (None: whole split)
+    val_use_depth: bool = False  # validation masks image nodes by depth (False: RGB only, as m23d eval)
 
     # ---- ground truth (2D3D-MATR): a pixel and a point match when both hold ----
     gt_radius_3d: float = 0.0375  # m, back-projected pixel vs. transformed point
@@ -101,12 +102,13 @@ class TrainConfig:
     rl_warmup_epochs: int = 20  # paper: 20 epochs of MAE-only training before the policy acts
     rl_delta: float = 1e-3  # R = 1 / (L_i + delta)
     rl_objective: str = "corrected"  # "paper": L_t = -logprob * R literally (see srlm.policy_loss)
-    rl_baseline_momentum: float = 0.0  # >0: subtract an EMA of R (variance reduction); 0 = paper
+    rl_baseline_momentum: float = 0.9  # subtract an EMA of R (variance reduction; 0 = none, as the paper)
 
     # ---- bookkeeping ----
     checkpoint_every: int = 500  # steps between checkpoints (one is always written at the end)
     keep_checkpoints: int = 3  # step checkpoints kept besides last.pt (0: keep all)
     device: str = "auto"  # "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
+    num_threads: int | None = None  # torch CPU threads (None: torch's default); 1 is fastest on a busy CPU
     progress: bool = True  # progress bar with live losses on stderr
 
     def __post_init__(self) -> None:
@@ -124,6 +126,8 @@ class TrainConfig:
             raise ConfigError(f"points_cap must be >= 16 points, got {self.points_cap}")
         if self.k1 < 0 or self.k2 < 0 or self.mae_local_k < 1 or self.fine_max_pairs < 2:
             raise ConfigError("k1, k2 must be >= 0, mae_local_k >= 1 and fine_max_pairs >= 2")
+        if self.num_threads is not None and self.num_threads < 1:
+            raise ConfigError(f"num_threads must be >= 1, got {self.num_threads}")
         if not 0.0 <= self.rl_baseline_momentum < 1.0:
             raise ConfigError(f"rl_baseline_momentum must be in [0, 1), got {self.rl_baseline_momentum}")
 

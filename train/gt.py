@@ -149,13 +149,13 @@ def point_geometry(points0: np.ndarray, K: np.ndarray, T_cam_from_cloud: np.ndar
     )
 
 
-def _masked_sphere(points: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Centres (B, 3) and radii (B,) of the masked points (B, K, 3); empty rows get radius 0."""
-    w = masks.float()
-    n = w.sum(1).clamp(min=1.0)
-    centers = (points * w.unsqueeze(-1)).sum(1) / n.unsqueeze(-1)
-    radii = (torch.linalg.norm(points - centers.unsqueeze(1), dim=-1) * w).amax(1)
-    return centers, radii
+def _nearest_per_group(a: np.ndarray, group: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Indices of the pairs with the smallest ``dist`` in every (a, group) combination."""
+    order = np.lexsort((dist, group, a))
+    a_s, g_s = a[order], group[order]
+    first = np.ones(len(order), bool)
+    first[1:] = (a_s[1:] != a_s[:-1]) | (g_s[1:] != g_s[:-1])
+    return order[first]
 
 
 @torch.no_grad()
@@ -166,9 +166,19 @@ def node_overlaps(
     point_patches: PointPatches,
     radius_3d: float,
     radius_2d: float,
-    chunk_elements: int = 1 << 22,
 ) -> CoarseGT:
-    """Overlap ratios of every intersecting (image node, point node) pair (see the module docstring).
+    """Overlap ratios of every overlapping (image node, point node) pair (see the module docstring).
+
+    For a pixel p of image patch I and point patch P: p overlaps P when the
+    nearest point of P to p (in 3-D) is closer than ``radius_3d`` and its
+    projection lies within ``radius_2d`` of p; symmetrically for a point of P
+    and the nearest depth pixel of I. img_overlap = overlapping depth pixels /
+    depth pixels of I; pcd_overlap = overlapping points / points of P (points
+    behind the camera never overlap but count in their patch's size).
+
+    Computed from the (pixel, point) pairs closer than ``radius_3d`` (a KD-tree
+    ball query), which contain every nearest neighbour that can pass the test,
+    so no (patch, patch, pixels, points) block is ever built.
 
     Args:
         img: the image's fine pixels (``image_geometry``).
@@ -176,59 +186,79 @@ def node_overlaps(
         pcd: stage-0 points in the camera frame (``point_geometry``).
         point_patches: point nodes (``partition_points``); invalid nodes get no pairs.
         radius_3d: m; radius_2d: px.
-        chunk_elements: bound on the elements of one (pairs, Ki, Kc) distance block (memory).
 
     Returns:
-        CoarseGT with img/pcd overlaps > 0 on both sides.
+        CoarseGT of the pairs with both overlaps > 0.
     """
-    pcd_idx = torch.from_numpy(np.asarray(point_patches.node_indices, np.int64))  # (Np, Kc) pad n0
-    pcd_mask = torch.from_numpy(np.asarray(point_patches.node_masks, bool))
-    pcd_node_ok = torch.from_numpy(np.asarray(point_patches.node_valid, bool)) & pcd_mask.any(1)
-    pad = torch.full((1, 3), 0.0)
-    pcd_pts = torch.cat([pcd.points_cam, pad])[pcd_idx]  # (Np, Kc, 3)
-    pcd_uv = torch.cat([pcd.uv, pad[:, :2] + FAR_PIXEL])[pcd_idx]  # (Np, Kc, 2)
-    pcd_mask = pcd_mask & torch.cat([pcd.in_front, torch.zeros(1, dtype=torch.bool)])[pcd_idx]
-    pcd_centers, pcd_radii = _masked_sphere(pcd_pts, pcd_mask)
+    from scipy.spatial import cKDTree
 
-    out_img, out_pcd, out_io, out_po = [], [], [], []
-    for level, pix in enumerate(image_patches.pixel_index):
-        pix = torch.from_numpy(np.asarray(pix, np.int64))  # (Mi, Ki)
-        img_pts, img_uv, img_mask = img.points[pix], img.uv[pix], img.valid[pix]
-        img_centers, img_radii = _masked_sphere(img_pts, img_mask)
-        img_ok = img_mask.any(1)
-        reach = img_radii[:, None] + pcd_radii[None, :] + radius_3d
-        near = torch.cdist(img_centers, pcd_centers) < reach
-        near &= img_ok[:, None] & pcd_node_ok[None, :]
-        ci, cp = torch.nonzero(near, as_tuple=True)
-        if ci.numel() == 0:
-            continue
-        ki, kc = pix.shape[1], pcd_idx.shape[1]
-        step = max(1, chunk_elements // (ki * kc))
-        for s in range(0, ci.numel(), step):
-            bi, bp = ci[s : s + step], cp[s : s + step]
-            ip, iu, im = img_pts[bi], img_uv[bi], img_mask[bi]  # (b, Ki, .)
-            pp, pu, pm = pcd_pts[bp], pcd_uv[bp], pcd_mask[bp]  # (b, Kc, .)
-            dist = torch.cdist(ip, pp)  # (b, Ki, Kc)
-            inf = torch.tensor(float("inf"))
-            # image side: nearest real point of the patch for every pixel
-            d_i, j_i = torch.where(pm[:, None, :], dist, inf).min(dim=2)
-            nn_uv = torch.gather(pu, 1, j_i.unsqueeze(-1).expand(-1, -1, 2))
-            ok_i = (d_i < radius_3d) & (torch.linalg.norm(iu - nn_uv, dim=-1) < radius_2d) & im
-            # point side: nearest depth pixel of the patch for every point
-            d_p, j_p = torch.where(im[:, :, None], dist, inf).min(dim=1)
-            nn_uv = torch.gather(iu, 1, j_p.unsqueeze(-1).expand(-1, -1, 2))
-            ok_p = (d_p < radius_3d) & (torch.linalg.norm(pu - nn_uv, dim=-1) < radius_2d) & pm
-            r_i = ok_i.sum(1).float() / im.sum(1).clamp(min=1).float()
-            r_p = ok_p.sum(1).float() / pm.sum(1).clamp(min=1).float()
-            keep = (r_i > 0) & (r_p > 0)
-            out_img.append(bi[keep] + image_patches.node_level_offset[level])
-            out_pcd.append(bp[keep])
-            out_io.append(r_i[keep])
-            out_po.append(r_p[keep])
-    if not out_img:
-        empty_l, empty_f = torch.zeros(0, dtype=torch.long), torch.zeros(0)
+    empty_l, empty_f = torch.zeros(0, dtype=torch.long), torch.zeros(0)
+    n0 = pcd.points_cam.shape[0]
+    node_idx = np.asarray(point_patches.node_indices, np.int64)
+    node_mask = np.asarray(point_patches.node_masks, bool)
+    num_pcd_nodes = len(node_idx)
+    patch_of_point = np.full(n0 + 1, -1, np.int64)  # a point belongs to at most one patch
+    rows = np.repeat(np.arange(num_pcd_nodes), node_idx.shape[1])
+    flat = node_idx.reshape(-1)
+    patch_of_point[flat[node_mask.reshape(-1)]] = rows[node_mask.reshape(-1)]
+    patch_of_point = patch_of_point[:n0]
+    pcd_size = node_mask.sum(1)
+    pcd_ok = np.asarray(point_patches.node_valid, bool)
+
+    valid_px = np.flatnonzero(img.valid.numpy())
+    usable = np.flatnonzero(pcd.in_front.numpy() & (patch_of_point >= 0))
+    if len(valid_px) == 0 or len(usable) == 0:
         return CoarseGT(empty_l, empty_l.clone(), empty_f, empty_f.clone())
-    return CoarseGT(torch.cat(out_img), torch.cat(out_pcd), torch.cat(out_io), torch.cat(out_po))
+    px_xyz = img.points.numpy()[valid_px].astype(np.float64)
+    pt_xyz = pcd.points_cam.numpy()[usable].astype(np.float64)
+    pairs = cKDTree(px_xyz).sparse_distance_matrix(cKDTree(pt_xyz), radius_3d, output_type="ndarray")
+    if len(pairs) == 0:
+        return CoarseGT(empty_l, empty_l.clone(), empty_f, empty_f.clone())
+    keep = pairs["v"] < radius_3d  # strict, as the reference
+    pix = valid_px[pairs["i"][keep]]  # fine-map index
+    pts = usable[pairs["j"][keep]]  # stage-0 index
+    d3 = pairs["v"][keep]
+    d2 = np.linalg.norm(img.uv.numpy()[pix].astype(np.float64) - pcd.uv.numpy()[pts], axis=1)
+    ok2 = d2 < radius_2d
+    patch_p = patch_of_point[pts]
+
+    # image side: per (pixel, point patch), the nearest point decides
+    sel = _nearest_per_group(pix, patch_p, d3)
+    sel = sel[ok2[sel]]
+    img_pix, img_patch = pix[sel], patch_p[sel]
+
+    num_fine = img.points.shape[0]
+    out = []
+    for level, pix_index in enumerate(image_patches.pixel_index):
+        pix_index = np.asarray(pix_index, np.int64)
+        m_l = len(pix_index)
+        node_of_pixel = np.full(num_fine, -1, np.int64)
+        node_of_pixel[pix_index] = np.repeat(np.arange(m_l), pix_index.shape[1]).reshape(pix_index.shape)
+        img_size = img.valid.numpy()[pix_index].sum(1)
+        # image-side counts for (image node, point node)
+        inode = node_of_pixel[img_pix]
+        ok = inode >= 0
+        key_i = inode[ok] * num_pcd_nodes + img_patch[ok]
+        # point side: per (point, image node of this level), the nearest depth pixel decides
+        inode_all = node_of_pixel[pix]
+        sel_p = _nearest_per_group(pts, inode_all, d3)
+        sel_p = sel_p[ok2[sel_p] & (inode_all[sel_p] >= 0)]
+        key_p = inode_all[sel_p] * num_pcd_nodes + patch_p[sel_p]
+        ki, ci = np.unique(key_i, return_counts=True)
+        kp, cp = np.unique(key_p, return_counts=True)
+        both, ia, ib = np.intersect1d(ki, kp, assume_unique=True, return_indices=True)
+        inodes, pnodes = both // num_pcd_nodes, both % num_pcd_nodes
+        good = pcd_ok[pnodes] & (img_size[inodes] > 0)
+        r_i = ci[ia] / np.maximum(img_size[inodes], 1)
+        r_p = cp[ib] / np.maximum(pcd_size[pnodes], 1)
+        out.append((inodes[good] + image_patches.node_level_offset[level], pnodes[good], r_i[good], r_p[good]))
+    cat = [np.concatenate([o[k] for o in out]) for k in range(4)]
+    return CoarseGT(
+        img_nodes=torch.from_numpy(cat[0].astype(np.int64)),
+        pcd_nodes=torch.from_numpy(cat[1].astype(np.int64)),
+        img_overlaps=torch.from_numpy(cat[2].astype(np.float32)),
+        pcd_overlaps=torch.from_numpy(cat[3].astype(np.float32)),
+    )
 
 
 @torch.no_grad()

@@ -4,11 +4,13 @@ Pixel (u, v) with integer u, v is the *centre* of the pixel in column u, row v;
 ``u = fx * X / Z + cx``. The ray of pixel (u, v) has camera-frame direction
 ``((u - cx) / fx, (v - cy) / fy, 1)``: with this unnormalised direction the hit
 distance Open3D returns is the z-depth. (Open3D's ``create_rays_pinhole`` shoots
-through u + 0.5, v + 0.5 instead; its rays equal ours for cx - 0.5, cy - 0.5.)
+through u + 0.5, v + 0.5 instead; its rays equal ours when given cx + 0.5, cy + 0.5.)
 """
 from __future__ import annotations
 
 import numpy as np
+
+from m23d_infer.metrics import backproject_pixels
 
 #: Kinect-like focal length (px) at 640 px image width; other sizes scale it.
 FOCAL_AT_640 = 525.0
@@ -64,8 +66,5 @@ def backproject_depth(depth_m: np.ndarray, K: np.ndarray, stride: int = 1) -> tu
     d = depth_m[::stride, ::stride]
     v, u = np.nonzero(d > 0)
     z = d[v, u].astype(np.float64)
-    u, v = u * stride, v * stride
-    x = (u - K[0, 2]) / K[0, 0]
-    y = (v - K[1, 2]) / K[1, 1]
-    x = x - K[0, 1] * y / K[0, 0]
-    return np.stack([x * z, y * z, z], axis=1), np.stack([u, v], axis=1)
+    uv = np.stack([u * stride, v * stride], axis=1)
+    return backproject_pixels(uv, z, K), uv

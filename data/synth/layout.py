@@ -249,7 +249,7 @@ def generate_layout(rng: np.random.Generator, photos: PhotoBank | None = None) -
 
     floor_m = sc.material(str(rng.choice(["wood", "tiles", "photo-tile", "checker"])), tile=float(rng.uniform(0.5, 2.0)))
     ceil_m = sc.material("paint", tile=3.0)
-    wall_kinds = ["paint", "paint", "stripes", "tiles", "photo-tile", "wood"]
+    wall_kinds = ["paint", "stripes", "tiles", "photo-tile", "photo-tile", "wood", "fabric"]
     wall_m = [sc.material(str(rng.choice(wall_kinds)), tile=float(rng.uniform(0.6, 2.5))) for _ in range(2)]
 
     Z = np.array([0, 0, 1.0])
@@ -372,7 +372,7 @@ def generate_layout(rng: np.random.Generator, photos: PhotoBank | None = None) -
             _small_object(sc, s)
 
     # pictures on the walls and a rug
-    for _ in range(int(rng.integers(1, 5))):
+    for _ in range(int(rng.integers(2, 7))):
         wi = int(rng.integers(0, 4))
         o, ax, length = walls[wi]
         w, h = rng.uniform(0.3, 1.2), rng.uniform(0.3, 0.9)
@@ -402,12 +402,6 @@ def generate_layout(rng: np.random.Generator, photos: PhotoBank | None = None) -
         lights.append(PointLight(p, colour, float(rng.uniform(2.0, 5.0))))
     ambient = np.full(3, rng.uniform(0.12, 0.3)) * np.array([1.0, 1.0, rng.uniform(0.95, 1.08)])
     lighting = Lighting(lights=tuple(lights), ambient=ambient, exposure=float(rng.uniform(0.9, 1.6)))
-
-    # wall points as extra look-at targets (so paths also look at walls and pictures)
-    for _ in range(3):
-        wi = int(rng.integers(0, 4))
-        o, ax, length = walls[wi]
-        sc.targets.append(np.asarray(o, float) + ax * rng.uniform(0.5, length - 0.5) + Z * rng.uniform(0.6, 1.6))
 
     return SceneLayout(
         mesh=sc.mesh.build(),

@@ -30,7 +30,8 @@ class RayHits:
 
     z: exact z-depth (m), inf where nothing was hit; triangle: int64 triangle id, -1 = none;
     bary: (H, W, 2) barycentric (a, b); normal: (H, W, 3) unit triangle normal facing the camera;
-    cos_incidence: |cos| between ray and normal.
+    cos_incidence: |cos| between ray and normal; world_dirs: (H, W, 3) world ray directions
+    (camera z = 1), so the hit point is ``camera_centre + z * world_dirs``.
     """
 
     z: np.ndarray
@@ -38,6 +39,7 @@ class RayHits:
     bary: np.ndarray
     normal: np.ndarray
     cos_incidence: np.ndarray
+    world_dirs: np.ndarray
 
 
 @dataclass
@@ -86,7 +88,8 @@ class Renderer:
         R, t = T_world_from_cam[:3, :3].astype(np.float32), T_world_from_cam[:3, 3].astype(np.float32)
         rays = np.empty((len(d_cam), 6), np.float32)
         rays[:, :3] = t
-        np.matmul(d_cam, R.T, out=rays[:, 3:])
+        # d_world = R @ d_cam with d_cam.z = 1, written out (a BLAS (N,3)@(3,3) is ~10x slower here)
+        rays[:, 3:] = d_cam[:, :1] * R[:, 0] + d_cam[:, 1:2] * R[:, 1] + R[:, 2]
         ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         z = ans["t_hit"].numpy()  # direction has camera z = 1 -> t_hit is the z-depth
         hit = np.isfinite(z)
@@ -102,6 +105,7 @@ class Renderer:
             bary=ans["primitive_uvs"].numpy().reshape(height, width, 2),
             normal=n.reshape(height, width, 3),
             cos_incidence=cos.reshape(shape),
+            world_dirs=rays[:, 3:].reshape(height, width, 3),
         )
 
     def shade_hits(self, hits: RayHits, T_world_from_cam: np.ndarray, K: np.ndarray, exposure: float) -> np.ndarray:
@@ -118,9 +122,7 @@ class Renderer:
         cos = np.maximum(hits.cos_incidence.reshape(-1), 0.25)
         mpp = z / (np.float32(K[0, 0]) * cos)  # metres per pixel on the surface
         albedo = self.atlas.lookup(mesh.material[tri], uv, mpp)
-        d_cam, _ = self._dirs(K, H, W)
-        R, t = T_world_from_cam[:3, :3].astype(np.float32), T_world_from_cam[:3, 3].astype(np.float32)
-        pts = (d_cam * z[:, None]) @ R.T + t
+        pts = hits.world_dirs.reshape(-1, 3) * z[:, None] + T_world_from_cam[:3, 3].astype(np.float32)
         nrm = hits.normal.reshape(-1, 3)
         visible = self._visibility(pts, nrm, H, W) if self.shadows else None
         rad = shade(albedo, pts, nrm, self.layout.lighting, visible)

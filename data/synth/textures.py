@@ -216,7 +216,7 @@ class TextureAtlas:
     levels are stored flat in one (sum_l M*s_l^2, 3) array so a lookup is one gather.
     """
 
-    def __init__(self, materials: list[Material], min_level_size: int = 4) -> None:
+    def __init__(self, materials: list[Material], min_level_size: int = 1) -> None:
         if not materials:
             raise ValueError("no materials")
         tex = np.stack([m.texture for m in materials]).astype(np.float32)

@@ -1,11 +1,11 @@
 """Smooth hand-held camera paths inside a room, looking at the furniture.
 
-The eye follows a Catmull-Rom spline through random waypoints in the room's free
-space (away from the walls and the furniture footprints, at a hand-held height)
-resampled at a walking speed of ``speed`` m/s and ``fps`` frames per second
-(7-Scenes-like 30 fps spacing). The look-at point moves smoothly between targets
-(furniture, objects, pictures, wall points). Hand shake adds low-frequency
-jitter to position, view direction and roll.
+Every few seconds a key frame places the eye 0.9-2.2 m from a target (furniture,
+an object, a picture, a wall point) at a hand-held height, in the room's free
+space (away from the walls and furniture footprints); eye and look-at point
+follow Catmull-Rom splines through the keys, sampled at ``fps`` frames per second
+(7-Scenes-like 30 fps spacing, walking speed below ``max_speed``). Hand shake adds
+low-frequency jitter to position, view direction and roll.
 
 Poses are ``T_world_from_cam`` (4x4, camera-to-world), OpenCV camera axes
 (x right, y down, z forward), world z up.
@@ -22,15 +22,20 @@ from m23d.data.synth.layout import SceneLayout
 @dataclass(frozen=True)
 class TrajectoryConfig:
     fps: float = 30.0
-    speed: tuple[float, float] = (0.15, 0.35)  # walking speed range (m/s)
-    height: tuple[float, float] = (1.1, 1.8)  # eye height range (m)
-    wall_margin: float = 0.45  # eye keeps this far from the walls (m)
-    furniture_margin: float = 0.3  # ... and from furniture footprints (m)
-    target_period: tuple[float, float] = (2.0, 4.0)  # seconds between look-at targets
-    min_target_distance: float = 0.8  # look-at points at least this far (m)
-    shake_position: float = 0.008  # m, std of the positional hand shake
-    shake_angle: float = 0.6  # deg, std of the angular hand shake
-    waypoint_spacing: tuple[float, float] = (0.6, 1.4)  # m between spline waypoints
+    target_period: tuple[float, float] = (2.0, 4.0)  # seconds between look-at key targets
+    view_distance: tuple[float, float] = (0.9, 2.2)  # m, eye-to-target distance at the key frames
+    max_speed: float = 0.45  # m/s, key eyes closer than max_speed * period to the previous one
+    max_turn_deg: float = 70.0  # deg, change of viewing azimuth between key frames
+    height: tuple[float, float] = (1.0, 1.8)  # eye height range (m)
+    wall_margin: float = 0.35  # eye keeps this far from the walls (m)
+    furniture_margin: float = 0.25  # ... and from furniture footprints (m)
+    min_target_distance: float = 0.7  # the interpolated look-at point stays at least this far (m)
+    neighbour_radius: float = 2.5  # m, the next key target is, with probability stay_near, this close to the current one
+    stay_near: float = 0.65
+    min_clearance: float = 0.3  # m, the eye keeps at least this distance from every surface
+    min_view_depth: float = 0.6  # m, at key frames the median depth of a coarse ray grid is at least this
+    shake_position: float = 0.006  # m, std of the positional hand shake
+    shake_angle: float = 0.5  # deg, std of the angular hand shake
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
@@ -82,70 +87,109 @@ def _free(layout: SceneLayout, xy: np.ndarray, cfg: TrajectoryConfig) -> np.ndar
     return ok
 
 
+class _Geometry:
+    """Ray casts and distances against the scene mesh (to keep the camera off surfaces and targets visible)."""
+
+    def __init__(self, layout: SceneLayout) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(layout.mesh.vertices), o3d.core.Tensor(layout.mesh.triangles))
+
+    def clear(self, points: np.ndarray, clearance: float) -> bool:
+        d = self.scene.compute_distance(self._o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
+        return bool(np.all(d > clearance))
+
+    def view_ok(self, eye: np.ndarray, target: np.ndarray, cfg: TrajectoryConfig) -> bool:
+        """The target is not hidden (the centre ray reaches it) and the view is not blocked up close."""
+        if not self.clear(eye[None], cfg.min_clearance):
+            return False
+        T = look_at(eye, target)
+        g = np.linspace(-0.45, 0.45, 5)
+        dirs = np.stack(np.meshgrid(g, g * 0.75), -1).reshape(-1, 2)
+        d_cam = np.column_stack([dirs, np.ones(len(dirs))])
+        d = d_cam @ T[:3, :3].T
+        rays = np.column_stack([np.tile(eye, (len(d), 1)), d]).astype(np.float32)
+        z = self.scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy()
+        r = np.linalg.norm(target - eye)
+        centre = z[len(z) // 2]
+        return bool(centre > 0.8 * r - 0.1 and np.median(np.where(np.isfinite(z), z, 10.0)) > cfg.min_view_depth)
+
+
+def _key_frames(layout: SceneLayout, scene: "_Geometry", n_keys: int, periods: np.ndarray, rng: np.random.Generator,
+                cfg: TrajectoryConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """Key eyes (n_keys, 3) and key targets (n_keys, 3), or None if no valid chain was found."""
+    targets = layout.targets
+    eyes, looks = [], []
+    ti = int(rng.integers(len(targets)))
+    azimuth = rng.uniform(0, 2 * np.pi)
+    for k in range(n_keys):
+        for attempt in range(60):
+            if k > 0:  # next target: near the current one (mostly)
+                d = np.linalg.norm(targets[:, :2] - targets[ti, :2], axis=1)
+                near = np.nonzero(d < cfg.neighbour_radius)[0]
+                cand = near if len(near) and rng.random() < cfg.stay_near else np.arange(len(targets))
+                tj = int(rng.choice(cand))
+            else:
+                tj = ti
+            tgt = targets[tj] + rng.normal(0, 0.08, 3)
+            az = azimuth + np.radians(rng.uniform(-cfg.max_turn_deg, cfg.max_turn_deg)) if k > 0 else rng.uniform(0, 2 * np.pi)
+            r = rng.uniform(*cfg.view_distance)
+            h = rng.uniform(*cfg.height)
+            # the eye is r metres from the target (3-D), looking back along azimuth az
+            horiz = np.sqrt(max(r**2 - (h - tgt[2]) ** 2, 0.09))
+            eye = np.array([tgt[0] - horiz * np.cos(az), tgt[1] - horiz * np.sin(az), h])
+            if not _free(layout, eye[None, :2], cfg)[0] or not scene.view_ok(eye, tgt, cfg):
+                continue
+            if k > 0 and np.linalg.norm(eye - eyes[-1]) > cfg.max_speed * periods[k - 1]:
+                continue
+            eyes.append(eye)
+            looks.append(tgt)
+            ti, azimuth = tj, az
+            break
+        else:
+            return None
+    return np.array(eyes), np.array(looks)
+
+
 def handheld_trajectory(layout: SceneLayout, n_frames: int, rng: np.random.Generator,
-                        cfg: TrajectoryConfig = TrajectoryConfig(), tries: int = 50) -> np.ndarray:
-    """(n_frames, 4, 4) T_world_from_cam along a smooth hand-held path in ``layout``."""
+                        cfg: TrajectoryConfig = TrajectoryConfig(), tries: int = 40) -> np.ndarray:
+    """(n_frames, 4, 4) T_world_from_cam along a smooth hand-held path in ``layout``.
+
+    Key frames every ``target_period`` seconds place the eye ``view_distance`` metres
+    from a target (furniture, object, picture, wall point), the next target being
+    mostly a neighbour of the current one; eye and look-at point follow Catmull-Rom
+    splines through the keys (time-parameterised), the eye stays in free space.
+    """
     W, D, _ = layout.room
     fps = cfg.fps
-    speed = rng.uniform(*cfg.speed)
-    length = max(speed * n_frames / fps, 0.05)
-    eye = None
-    for _ in range(tries):
-        # waypoints by a random walk in free space
-        pts = []
-        for _ in range(200):
-            c = rng.uniform([cfg.wall_margin] * 2, [W - cfg.wall_margin, D - cfg.wall_margin])
-            if _free(layout, c[None], cfg)[0]:
-                pts.append(c)
-                break
-        if not pts:
-            continue
-        total = 0.0
-        heading = rng.uniform(0, 2 * np.pi)
-        while total < length * 1.3 + 0.5:
-            for _ in range(30):
-                step = rng.uniform(*cfg.waypoint_spacing)
-                h = heading + rng.normal(0, 0.9)
-                c = pts[-1] + step * np.array([np.cos(h), np.sin(h)])
-                if _free(layout, c[None], cfg)[0]:
-                    heading = h
-                    pts.append(c)
-                    total += step
-                    break
-            else:
-                break
-        if len(pts) < 2 or total < min(length, 0.3):
-            continue
-        z = rng.uniform(*cfg.height, size=len(pts))
-        wp = np.column_stack([pts, z])
-        dense = _catmull_rom(wp, 200)
-        if not _free(layout, dense[:, :2], cfg).all():
-            continue
-        seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
-        s = np.concatenate([[0], np.cumsum(seg)])
-        if s[-1] < length:
-            continue
-        # arc-length resampling with a gently varying speed
-        start = rng.uniform(0, s[-1] - length)
-        vary = 1 + 0.25 * _smooth_noise(rng, n_frames, 1, fps, freqs=(0.1, 0.25))[:, 0]
-        steps = np.concatenate([[0], np.cumsum(np.maximum(vary[1:], 0.2))])
-        steps = start + steps / max(steps[-1], 1e-9) * length
-        eye = np.stack([np.interp(steps, s, dense[:, k]) for k in range(3)], axis=1)
-        break
-    if eye is None:  # tiny or crowded room: stand still near the centre and look around
-        eye = np.tile([W / 2, D / 2, np.mean(cfg.height)], (n_frames, 1))
-    eye = eye + cfg.shake_position * _smooth_noise(rng, n_frames, 3, fps)
-
-    # look-at targets: switch every few seconds, smoothly interpolated
+    scene = _Geometry(layout)
     n_keys = max(2, int(np.ceil(n_frames / fps / cfg.target_period[0])) + 2)
-    key_t = np.cumsum(rng.uniform(*cfg.target_period, size=n_keys) * fps) - rng.uniform(0, cfg.target_period[0] * fps)
-    key_t = np.concatenate([[min(key_t[0], 0.0) - fps], key_t])
-    targets = layout.targets[rng.integers(0, len(layout.targets), size=len(key_t))]
-    targets = targets + rng.normal(0, 0.1, targets.shape)
-    dense_t = _catmull_rom(np.column_stack([key_t, targets]), 60)
-    order = np.argsort(dense_t[:, 0])
-    frames = np.arange(n_frames, dtype=np.float64)
-    look = np.stack([np.interp(frames, dense_t[order, 0], dense_t[order, k]) for k in (1, 2, 3)], axis=1)
+    eye = look = None
+    for _ in range(tries):
+        periods = rng.uniform(*cfg.target_period, size=n_keys)
+        keys = _key_frames(layout, scene, n_keys, periods, rng, cfg)
+        if keys is None:
+            continue
+        key_t = np.concatenate([[0.0], np.cumsum(periods[:-1])]) * fps - rng.uniform(0, periods[0] * fps)
+        samples = 40
+        dense_eye = _catmull_rom(np.column_stack([key_t, keys[0]]), samples)
+        dense_look = _catmull_rom(np.column_stack([key_t, keys[1]]), samples)
+        if not _free(layout, dense_eye[:, 1:3], cfg).all() or not scene.clear(dense_eye[:, 1:], cfg.min_clearance):
+            continue
+        frames = np.arange(n_frames, dtype=np.float64)
+        eye = np.stack([np.interp(frames, dense_eye[:, 0], dense_eye[:, k]) for k in (1, 2, 3)], axis=1)
+        look = np.stack([np.interp(frames, dense_look[:, 0], dense_look[:, k]) for k in (1, 2, 3)], axis=1)
+        break
+    if eye is None:  # tiny or crowded room: stand near the centre and pan over the targets
+        eye = np.tile([W / 2, D / 2, np.mean(cfg.height)], (n_frames, 1))
+        idx = rng.integers(0, len(layout.targets), size=n_keys)
+        key_t = np.arange(n_keys) * np.mean(cfg.target_period) * fps
+        dense = _catmull_rom(np.column_stack([key_t, layout.targets[idx]]), 40)
+        frames = np.arange(n_frames, dtype=np.float64)
+        look = np.stack([np.interp(frames, dense[:, 0], dense[:, k]) for k in (1, 2, 3)], axis=1)
+    eye = eye + cfg.shake_position * _smooth_noise(rng, n_frames, 3, fps)
     # keep the look-at point far enough in front of the eye
     d = look - eye
     dist = np.linalg.norm(d, axis=1, keepdims=True)
@@ -155,8 +199,7 @@ def handheld_trajectory(layout: SceneLayout, n_frames: int, rng: np.random.Gener
     poses = np.empty((n_frames, 4, 4))
     for i in range(n_frames):
         T = look_at(eye[i], look[i], roll=ang[i, 2])
-        # small yaw/pitch shake about the camera's own axes
-        ax, ay = ang[i, 0], ang[i, 1]
+        ax, ay = ang[i, 0], ang[i, 1]  # small pitch/yaw shake about the camera's own axes
         Rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
         Ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
         T[:3, :3] = T[:3, :3] @ Rx @ Ry

@@ -196,18 +196,89 @@ def read_cloud(path) -> np.ndarray:
     return np.ascontiguousarray(pts[:, :3], dtype=np.float32)
 
 
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
 def _check_cloud_header(p: Path) -> None:
-    head = _read_bytes(p)[:4096]
+    """Header checks, and for PLY a size check, so that truncated files are refused before Open3D reads them."""
+    data = _read_bytes(p)
+    head = data[:65536]
     ext = p.suffix.lower()
-    if ext == ".ply":
-        if not head.startswith(b"ply"):
-            raise InputFileError(f"{p}: not a PLY file (no 'ply' magic line)")
-        if b"end_header" not in head:
-            raise InputFileError(f"{p}: PLY header is incomplete (truncated?)")
-        if b"element vertex" not in head:
-            raise InputFileError(f"{p}: PLY file has no vertex element")
-    elif ext == ".pcd" and b"DATA" not in head:
+    if ext == ".pcd":
+        _check_pcd(p, data)
+        return
+    if not head.startswith(b"ply"):
+        raise InputFileError(f"{p}: not a PLY file (no 'ply' magic line)")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise InputFileError(f"{p}: PLY header is incomplete (truncated?)")
+    body_start = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(data)
+    lines = head[:end].decode("ascii", "replace").splitlines()
+    fmt, elements = "", []  # (name, count, row bytes or None if it has list properties)
+    for line in lines:
+        w = line.split()
+        if not w:
+            continue
+        if w[0] == "format" and len(w) > 1:
+            fmt = w[1]
+        elif w[0] == "element" and len(w) == 3:
+            try:
+                elements.append([w[1], int(w[2]), 0])
+            except ValueError:
+                raise InputFileError(f"{p}: bad PLY element line {line!r}") from None
+        elif w[0] == "property" and elements and elements[-1][2] is not None:
+            if len(w) > 1 and w[1] == "list":
+                elements[-1][2] = None
+            elif len(w) > 1 and w[1] in _PLY_SIZES:
+                elements[-1][2] += _PLY_SIZES[w[1]]
+    vertex = [e for e in elements if e[0] == "vertex"]
+    if not vertex:
+        raise InputFileError(f"{p}: PLY file has no vertex element")
+    if vertex[0][1] == 0:
+        raise InputFileError(f"{p}: PLY file has 0 vertices")
+    body = len(data) - body_start
+    if fmt.startswith("binary"):
+        need = 0
+        for name, count, row in elements:  # fixed-size elements up to (and including) the vertices
+            if row is None:
+                break
+            need += count * row
+            if name == "vertex":
+                break
+        if body < need:
+            raise InputFileError(f"{p}: PLY file is truncated ({body} of at least {need} data bytes)")
+    elif fmt == "ascii":
+        rows = sum(1 for ln in data[body_start:].splitlines() if ln.strip())
+        before = 0
+        for name, count, _ in elements:
+            before += count
+            if name == "vertex":
+                break
+        if rows < before:
+            raise InputFileError(f"{p}: PLY file is truncated ({rows} data lines, header announces {before})")
+
+
+def _check_pcd(p: Path, data: bytes) -> None:
+    pos = data.find(b"\nDATA ")
+    if pos < 0:
         raise InputFileError(f"{p}: PCD header is incomplete or not a PCD file (no DATA line)")
+    eol = data.find(b"\n", pos + 1)
+    kind = data[pos + 6: eol if eol >= 0 else len(data)].strip()
+    n = None
+    for line in data[:pos].decode("ascii", "replace").splitlines():
+        w = line.split()
+        if len(w) == 2 and w[0] == "POINTS":
+            try:
+                n = int(w[1])
+            except ValueError:
+                raise InputFileError(f"{p}: bad PCD POINTS line {line!r}") from None
+    if n == 0:
+        raise InputFileError(f"{p}: PCD file has 0 points")
+    if kind == b"ascii" and n is not None and eol >= 0:
+        rows = sum(1 for ln in data[eol + 1:].splitlines() if ln.strip())
+        if rows < n:
+            raise InputFileError(f"{p}: PCD file is truncated ({rows} data lines, header announces {n})")
 
 
 def _k_from_json(p: Path, obj) -> tuple[np.ndarray, tuple[int, int] | None]:

@@ -97,6 +97,16 @@ def mutual_topk_mask(scores: np.ndarray, k: int, valid: np.ndarray | None = None
     return out
 
 
+def _mutual_topk_entries(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(b, i, j) of the mutual top-k entries of a (B, R, C) score stack (invalid entries already -inf)."""
+    if k == 1:  # argmax fast path (argpartition over the full stack is ~10x slower)
+        row_arg = scores.argmax(axis=-1)  # (B, R)
+        col_arg = scores.argmax(axis=-2)  # (B, C)
+        b, i = np.nonzero(np.take_along_axis(col_arg, row_arg, axis=-1) == np.arange(scores.shape[1]))
+        return b, i, row_arg[b, i]
+    return np.nonzero(mutual_topk_mask(scores, k))
+
+
 def _check2(name, a, d=None):
     a = np.asarray(a)
     if a.ndim != 2 or (d is not None and a.shape[1] != d):
@@ -191,13 +201,17 @@ def fine_match(
         chunk = max(1, _FINE_CHUNK_ELEMENTS // max(1, pix.shape[1] * (pts.shape[1] + df)))
         for start in range(0, len(sel), chunk):  # chunks of pairs bound memory; not a loop per patch
             px, pt = pix[start:start + chunk], pts[start:start + chunk]
-            sim = 0.5 * (np.matmul(img_flat[px], pcd_pad[pt].transpose(0, 2, 1)) + 1.0)  # (c, P_l, P)
-            valid = np.broadcast_to((pt < n0)[:, None, :], sim.shape)
-            keep = mutual_topk_mask(sim, cfg.fine_topk, valid) & (sim > cfg.fine_min_score)
-            c, i, j = np.nonzero(keep)
+            sim = np.matmul(img_flat[px], pcd_pad[pt].transpose(0, 2, 1))  # (c, P_l, P) cosines
+            sim += 1.0
+            sim *= 0.5
+            sim += np.where(pt < n0, np.float32(0), np.float32(-np.inf))[:, None, :]  # mask padding
+            c, i, j = _mutual_topk_entries(sim, cfg.fine_topk)
+            score = sim[c, i, j]
+            ok = score > cfg.fine_min_score
+            c, i, j = c[ok], i[ok], j[ok]
             pix_out.append(px[c, i])
             pt_out.append(pt[c, j])
-            sc_out.append(sim[c, i, j].astype(np.float64))
+            sc_out.append(score[ok].astype(np.float64))
     if not pix_out:
         e = np.zeros(0, np.int64)
         return FineMatches(np.zeros((0, 2)), e, np.zeros(0), e)

@@ -192,7 +192,8 @@ def solve_pnp(
         err, z = reprojection_errors(img, obj, Kd, dd, R, t)
         inl = (err < thr) & (z > 0)
     except cv2.error as exc:
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown"
+        text = str(exc).strip()
+        msg = text.splitlines()[-1].split(" error: ", 1)[-1] if text else "unknown error"
         return _fail(n, f"OpenCV could not solve PnP: {msg}", method)
     if not (np.isfinite(R).all() and np.isfinite(t).all()):
         return _fail(n, "the refined pose is not finite", method)

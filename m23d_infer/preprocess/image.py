@@ -19,7 +19,10 @@ import numpy as np
 from m23d_infer.errors import ImageAspectError, InputShapeError
 from m23d_infer.preprocess.validate import validate_intrinsics
 
-__all__ = ["PreparedImage", "prepare_image", "to_float_image", "scale_intrinsics", "resize_depth", "ASPECT_TOLERANCE"]
+__all__ = [
+    "PreparedImage", "prepare_image", "to_float_image", "scale_intrinsics", "resize_depth", "validate_intrinsics",
+    "ASPECT_TOLERANCE",
+]
 
 #: Largest relative difference between the image's and the model's aspect ratio (W/H).
 ASPECT_TOLERANCE = 0.01

@@ -1,0 +1,1 @@
+"""Benchmarks (installed as m23d.bench; `m23d bench` runs bench/runtime.py)."""

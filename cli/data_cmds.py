@@ -1,0 +1,100 @@
+"""`m23d data ...`: synthetic scenes, pair preparation, the synth-v1 benchmark, the bundled sample."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from m23d.cli.common import fail, user_errors
+from m23d_infer.config import MatcherConfig
+
+data_app = typer.Typer(add_completion=False, no_args_is_help=True,
+                       help="Synthetic data, pair preparation (7-Scenes layout -> 2D3D-MATR metadata), the synth-v1 benchmark.")
+
+_VOXEL = MatcherConfig().points.voxel_size
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise fail(f"--size must look like 480x640 (height x width), got {text!r}") from None
+    if h < 8 or w < 8:
+        raise fail(f"--size {text} is too small")
+    return h, w
+
+
+@data_app.command("synth")
+@user_errors
+def synth(
+    out: Path = typer.Argument(..., help="Output folder (7-Scenes raw layout)."),
+    scenes: int = typer.Option(1, "--scenes", help="Number of scenes."),
+    frames: int = typer.Option(500, "--frames", help="Frames per sequence (30 fps-like spacing)."),
+    sequences: int = typer.Option(2, "--sequences", help="Sequences per scene; the last one goes to TestSplit.txt."),
+    seed: int = typer.Option(0, "--seed", help="Run seed (same seed, same data)."),
+    size: str = typer.Option("480x640", "--size", help="Image size HEIGHTxWIDTH."),
+    no_shadows: bool = typer.Option(False, "--no-shadows", help="Skip the shadow rays (faster)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace scene folders that already exist."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Render synthetic indoor RGB-D sequences into OUT in the 7-Scenes raw layout."""
+    from m23d.data.synth import SynthConfig, synthesize
+
+    h, w = _parse_size(size)
+    cfg = SynthConfig(height=h, width=w, frames_per_sequence=frames, sequences=sequences,
+                      test_sequences=1 if sequences > 1 else 0, shadows=not no_shadows)
+    info = synthesize(out, scenes, seed, cfg, progress=not quiet, overwrite=overwrite)
+    typer.echo(f"wrote {len(info['scenes'])} scenes x {sequences} sequences x {frames} frames ({h}x{w}) to {out}")
+
+
+@data_app.command("prepare")
+@user_errors
+def prepare_cmd(
+    raw: Path = typer.Argument(..., help="A 7-Scenes-layout folder (real 7-Scenes or `m23d data synth` output)."),
+    out: Path = typer.Argument(..., help="Output data root (metadata/*.pkl, fragments, paired images)."),
+    frames_per_fragment: int = typer.Option(25, "--frames-per-fragment", help="Depth frames fused per fragment."),
+    min_overlap: float = typer.Option(0.3, "--min-overlap", help="Keep pairs with at least this overlap (7-Scenes: 0.5)."),
+    voxel: float = typer.Option(_VOXEL, "--voxel", help="Fragment voxel size (m)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Fuse fragments, pick image-fragment pairs by overlap, write 2D3D-MATR metadata per split."""
+    from m23d.data.prepare import PrepareConfig, prepare
+
+    cfg = PrepareConfig(frames_per_fragment=frames_per_fragment, min_overlap=min_overlap, voxel_size=voxel)
+    report = prepare(raw, out, cfg, progress=not quiet)
+    typer.echo(report.summary())
+    typer.echo(f"metadata in {out / 'metadata'}; report in {out / 'metadata' / 'prepare-report.json'}")
+
+
+@data_app.command("synth-v1")
+@user_errors
+def synth_v1(
+    out: Path = typer.Argument(..., help="Output folder of the benchmark."),
+    keep_raw: bool = typer.Option(False, "--keep-raw", help="Keep the raw rendered frames (OUT/raw)."),
+    max_scenes_per_split: Optional[int] = typer.Option(None, "--max-scenes-per-split",
+                                                       help="Partial build for timing (not the benchmark)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Rebuild into a folder that holds a build."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Rebuild the fixed-seed synth-v1 benchmark (40/5/10 scenes, 240x320) into OUT."""
+    from m23d.data.benchmark import build_benchmark
+
+    info = build_benchmark(out, keep_raw=keep_raw, progress=not quiet, max_scenes_per_split=max_scenes_per_split,
+                           overwrite=overwrite)
+    pairs = ", ".join(f"{k} {v}" for k, v in info["pairs"].items())
+    typer.echo(f"{info['name']}{' (partial)' if info['partial'] else ''}: pairs {pairs}; "
+               f"{info['bytes'] / 1e6:.0f} MB; {info['seconds']['total']:.0f} s")
+
+
+@data_app.command("sample")
+@user_errors
+def sample(
+    out: Path = typer.Argument(Path("examples/synth-sample"), help="Output folder."),
+    preview: Optional[Path] = typer.Option(None, "--preview", help="Also write the colour | depth preview PNG here."),
+) -> None:
+    """Render the bundled sample pair (image.png, cloud.ply, K.txt, gt_pose.txt) from a held-out seed."""
+    from m23d.data.make_sample import make_sample
+
+    info = make_sample(out, preview)
+    typer.echo(f"wrote {out}: overlap {info['overlap']}, rotation {info['rotation_deg']} deg, {info['cloud_points']} points")

@@ -1,0 +1,31 @@
+"""`m23d eval METADATA --model M`: the published metrics over a metadata split."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from m23d.cli.common import user_errors
+
+
+@user_errors
+def eval_command(
+    metadata: Path = typer.Argument(..., help="2D3D-MATR metadata pickle of a split (e.g. data/synth-v1/metadata/test.pkl)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="m23d ONNX model (default: the bundled one)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write per-pair results and the summary as JSON here."),
+    depth: bool = typer.Option(False, "--depth/--no-depth", help="Give the registrar the image's depth (default: no)."),
+    root: Optional[Path] = typer.Option(None, "--root", help="Data root (default: next to the metadata)."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N pairs."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="ONNX Runtime intra-op threads."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Register every pair of a split and print IR / FMR / RR / RRE / RTE per scene and their mean."""
+    from m23d_infer.evaluate import evaluate
+    from m23d_infer.registrar import Registrar
+
+    registrar = Registrar(model=model, num_threads=threads)
+    report = evaluate(metadata, registrar, out_json=out, progress=not quiet, use_depth=depth, root=root, limit=limit)
+    typer.echo(report.table())
+    if out is not None:
+        typer.echo(f"per-pair results in {out}")

@@ -1,0 +1,41 @@
+"""``m23d export``: checkpoint -> verified ONNX model (registered by cli/app.py).
+
+torch is imported inside the command only, so ``m23d --help`` and the
+runtime commands work without it.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def export(
+    ckpt: Path = typer.Argument(..., help="Checkpoint written by training (m23d.models.save_checkpoint)."),
+    output: Path = typer.Option(Path("model.onnx"), "-o", "--output", help="ONNX file to write."),
+    verify: bool = typer.Option(
+        True, "--verify/--no-verify", help="Compare ONNX Runtime with PyTorch at two image and two cloud sizes."
+    ),
+    opset: int = typer.Option(17, "--opset", help="ONNX opset (17 for the TorchScript exporter, >= 18 for dynamo)."),
+    exporter: Optional[str] = typer.Option(
+        None, "--exporter", help="'torchscript' (default) or 'dynamo'.", show_default=False
+    ),
+) -> None:
+    """Export a matcher checkpoint to ONNX with m23d metadata; print the verification table."""
+    from m23d_infer.errors import M23DError
+
+    try:
+        from m23d.export import export_checkpoint
+    except ImportError as exc:  # torch/onnx missing
+        typer.echo(f"error: `m23d export` needs torch and onnx (pip install 'm23d[export]'): {exc}", err=True)
+        raise typer.Exit(2) from None
+    try:
+        report = export_checkpoint(
+            ckpt, output, verify=verify, opset=opset, exporter=exporter, log=lambda m: typer.echo(m, err=True)
+        )
+    except M23DError as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        typer.echo(f"error: {first}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(report.table())

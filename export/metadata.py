@@ -1,0 +1,79 @@
+"""The ``metadata_props`` an exported m23d ONNX file carries (DESIGN §5).
+
+Machine-read keys (names in ``m23d_infer.graph_io``; the runtime validates them):
+    m23d_format_version     FORMAT_VERSION
+    m23d_config             cfg.to_json() (the one source of every size)
+    m23d_neighbor_limits    JSON list [K_0, ..., K_S-1]
+    m23d_provenance         JSON object (training data, checkpoint, exporter, ...)
+
+Human-readable keys, all derived from the config (never read back; the config wins):
+    m23d_config_name, m23d_image_size ("HxW"), m23d_image_divisor, m23d_token_grid,
+    m23d_voxel_sizes_m, m23d_radii_m, m23d_kpconv_sigmas_m, m23d_matching (JSON),
+    m23d_training_data (provenance["training_data"] when given), m23d_inputs, m23d_outputs.
+"""
+from __future__ import annotations
+
+import json
+from typing import Any, Mapping, Sequence
+
+from m23d_infer import graph_io
+from m23d_infer.config import FORMAT_VERSION, MatcherConfig
+
+#: Prefix of every key m23d writes.
+PREFIX = "m23d_"
+
+
+def _floats(values: Sequence[float]) -> str:
+    return json.dumps([round(float(v), 6) for v in values])
+
+
+def build_metadata(
+    cfg: MatcherConfig, neighbor_limits: Sequence[int], provenance: Mapping[str, Any] | None = None
+) -> dict[str, str]:
+    """All metadata_props of an exported model, as key -> string.
+
+    Args:
+        cfg: the matcher config.
+        neighbor_limits: (K_0..K_S-1) the model was calibrated with.
+        provenance: JSON-able dict (e.g. {"training_data": ..., "checkpoint": ..., "exporter": ...}).
+    """
+    provenance = dict(provenance or {})
+    h, w = cfg.image_size()
+    gh, gw = cfg.token_grid()
+    meta = {
+        graph_io.META_FORMAT: str(FORMAT_VERSION),
+        graph_io.META_CONFIG: cfg.to_json(),
+        graph_io.META_NEIGHBOR_LIMITS: json.dumps([int(k) for k in neighbor_limits]),
+        graph_io.META_PROVENANCE: json.dumps(provenance, sort_keys=True, default=str),
+        PREFIX + "config_name": cfg.name,
+        PREFIX + "image_size": f"{h}x{w}",
+        PREFIX + "image_divisor": str(cfg.image_divisor()),
+        PREFIX + "token_grid": f"{gh}x{gw}",
+        PREFIX + "voxel_sizes_m": _floats(cfg.points.voxel_sizes()),
+        PREFIX + "radii_m": _floats(cfg.points.radii()),
+        PREFIX + "kpconv_sigmas_m": _floats(cfg.points.sigmas()),
+        PREFIX + "matching": json.dumps(_asdict(cfg.matching), sort_keys=True),
+        PREFIX + "training_data": str(provenance.get("training_data", "unknown")),
+        PREFIX + "inputs": ",".join(graph_io.input_names(cfg.points.num_stages)),
+        PREFIX + "outputs": ",".join(graph_io.OUTPUT_NAMES),
+    }
+    return meta
+
+
+def _asdict(obj) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(obj)
+
+
+def set_metadata(model, metadata: Mapping[str, str]) -> None:
+    """Replace the m23d keys of an ``onnx.ModelProto``'s metadata_props with ``metadata`` (in place)."""
+    keep = [(p.key, p.value) for p in model.metadata_props if not p.key.startswith(PREFIX)]
+    del model.metadata_props[:]
+    for key, value in keep + sorted(metadata.items()):
+        model.metadata_props.add(key=key, value=str(value))
+
+
+def read_metadata(model) -> dict[str, str]:
+    """metadata_props of an ``onnx.ModelProto`` as a dict."""
+    return {p.key: p.value for p in model.metadata_props}

@@ -1,0 +1,197 @@
+"""Run a registrar over a metadata split and compute the published metrics.
+
+    from m23d_infer.evaluate import evaluate
+    report = evaluate("data/synth-v1/metadata/test.pkl", Registrar("model.onnx"), out_json="results.json")
+    print(report.table())
+
+The registrar is any object with ``register(image, cloud, K, depth=None)`` returning
+an object with ``T_cam_from_cloud`` (4x4), ``pixels`` (K, 2) in the input image's
+pixel coordinates, ``points`` (K, 3) in the cloud's frame, and optionally
+``success``, ``reason`` and ``timings`` (dict name -> seconds); that is what
+:class:`m23d_infer.registrar.Registrar` returns. By default the registrar gets no
+depth (the paper registers an RGB image to a cloud); ``use_depth=True`` passes the
+image's depth (used to mask image patches). The depth is always used by the
+metric (Inlier Ratio), never by a registrar that was not given it.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from m23d_infer.dataset import atomic_write_bytes, check_files, load_pair, metadata_root, read_metadata
+from m23d_infer.errors import DataError, M23DError
+from m23d_infer.metrics import MetricConfig, PairMetrics, SummaryRow, aggregate, pair_metrics
+from m23d_infer.progress import progress_bar
+
+
+class RegistrarLike(Protocol):
+    def register(self, image: np.ndarray, cloud: np.ndarray, K: np.ndarray, depth: np.ndarray | None = None) -> Any: ...
+
+
+@dataclass
+class PairResult:
+    """One pair's outcome. Errors/metrics as in :mod:`m23d_infer.metrics`; times in seconds."""
+
+    index: int
+    scene_name: str
+    image_file: str
+    cloud_file: str
+    overlap: float
+    num_correspondences: int
+    inlier_ratio: float
+    feature_matched: bool
+    rmse: float
+    registered: bool
+    rre_deg: float
+    rte_m: float
+    registrar_success: bool | None
+    reason: str
+    timings: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+    T_est: list | None = None  # 4x4 as nested lists (None when the registrar gave none)
+
+    def metrics(self) -> PairMetrics:
+        return PairMetrics(self.num_correspondences, self.inlier_ratio, self.feature_matched, self.rmse,
+                           self.registered, self.rre_deg, self.rte_m)
+
+
+@dataclass
+class EvalReport:
+    """Per-pair results, per-scene summaries and their mean (scenes weigh the same)."""
+
+    metadata: str
+    use_depth: bool
+    metric_config: MetricConfig
+    pairs: list[PairResult]
+    per_scene: dict[str, SummaryRow]
+    mean: SummaryRow
+    seconds: float = 0.0
+
+    def table(self) -> str:
+        """The per-scene table in the layout of the paper's Tables I-II: one column per
+        scene and a Mean column; IR / FMR / RR in %, RRE in degrees, RTE in metres."""
+        cols = list(self.per_scene) + ["Mean"]
+        rows_src = list(self.per_scene.values()) + [self.mean]
+        spec = [("Pairs", "pairs", lambda v: f"{v:d}"),
+                ("Inlier Ratio (%)", "ir", lambda v: _fmt(100 * v, 1)),
+                ("Feature Matching Recall (%)", "fmr", lambda v: _fmt(100 * v, 1)),
+                ("Registration Recall (%)", "rr", lambda v: _fmt(100 * v, 1)),
+                ("RRE (deg)", "rre_deg", lambda v: _fmt(v, 2)),
+                ("RTE (m)", "rte_m", lambda v: _fmt(v, 3))]
+        cells = [[f(getattr(r, attr)) for r in rows_src] for _, attr, f in spec]
+        w0 = max(len(name) for name, _, _ in spec)
+        widths = [max(len(c), *(len(cells[i][j]) for i in range(len(spec)))) for j, c in enumerate(cols)]
+        line = lambda first, vals: " | ".join([first.ljust(w0)] + [v.rjust(w) for v, w in zip(vals, widths)])
+        out = [line("", cols), "-+-".join(["-" * w0] + ["-" * w for w in widths])]
+        out += [line(name, cells[i]) for i, (name, _, _) in enumerate(spec)]
+        return "\n".join(out)
+
+    def to_dict(self) -> dict:
+        return {
+            "metadata": self.metadata,
+            "use_depth": self.use_depth,
+            "metric_config": self.metric_config.to_dict(),
+            "seconds": self.seconds,
+            "mean": self.mean.to_dict(),
+            "per_scene": {k: v.to_dict() for k, v in self.per_scene.items()},
+            "pairs": [asdict(p) for p in self.pairs],
+        }
+
+    def write_json(self, path: str | os.PathLike) -> None:
+        """Write :meth:`to_dict` as JSON (NaN/inf become null), atomically."""
+        text = json.dumps(_json_safe(self.to_dict()), indent=1, allow_nan=False)
+        atomic_write_bytes(path, (text + "\n").encode())
+
+
+def _fmt(v: float, digits: int) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_json: str | os.PathLike | None = None,
+             progress: bool = True, use_depth: bool = False, root: str | os.PathLike | None = None,
+             metric_config: MetricConfig = MetricConfig(), limit: int | None = None) -> EvalReport:
+    """Register every pair of a split and compute IR / FMR / RR / RRE / RTE.
+
+    Args:
+        metadata_path: a 2D3D-MATR metadata pickle.
+        registrar: an object with ``register(image, cloud, K, depth=None)`` (see the module docstring).
+        out_json: if given, write the report (per-pair results included) there.
+        progress: show a progress bar.
+        use_depth: pass the image's depth to the registrar.
+        root: data root; default :func:`m23d_infer.dataset.metadata_root`.
+        metric_config: metric thresholds.
+        limit: evaluate only the first ``limit`` pairs (quick checks).
+
+    Raises:
+        DataError: the metadata is invalid, or refers to a missing file (the first one is named;
+            all files are checked before the first registration).
+    """
+    t0 = time.perf_counter()
+    entries = read_metadata(metadata_path)
+    if limit is not None:
+        entries = entries[: max(0, int(limit))]
+    if not entries:
+        raise DataError(f"{metadata_path} holds no pairs")
+    root = Path(root) if root is not None else metadata_root(metadata_path)
+    check_files(entries, root)
+    k_cache: dict[str, np.ndarray] = {}
+    results: list[PairResult] = []
+    with progress_bar(total=len(entries), desc="eval", unit="pair", enabled=progress) as bar:
+        for i, e in enumerate(entries):
+            pair = load_pair(e, root, k_cache)
+            t = time.perf_counter()
+            reason = ""
+            try:
+                reg = registrar.register(pair.image, pair.cloud, pair.K, depth=pair.depth if use_depth else None)
+            except M23DError as exc:  # a pair the registrar refuses is a failed pair, not the end of the run
+                reg, reason = None, f"{type(exc).__name__}: {exc}"
+            dt = time.perf_counter() - t
+            if reg is None:
+                pixels, points, T_est, success, timings = np.zeros((0, 2)), np.zeros((0, 3)), None, False, {}
+            else:
+                pixels = np.asarray(reg.pixels, np.float64).reshape(-1, 2)
+                points = np.asarray(reg.points, np.float64).reshape(-1, 3)
+                T_est = None if reg.T_cam_from_cloud is None else np.asarray(reg.T_cam_from_cloud, np.float64)
+                success = getattr(reg, "success", None)
+                success = None if success is None else bool(success)
+                reason = str(getattr(reg, "reason", "") or "")
+                timings = {str(k): float(v) for k, v in (getattr(reg, "timings", None) or {}).items()}
+            m = pair_metrics(pixels, points, T_est, pair.T_cam_from_cloud, pair.cloud, pair.depth, pair.K, metric_config)
+            results.append(PairResult(
+                index=i, scene_name=pair.scene_name, image_file=pair.image_file, cloud_file=pair.cloud_file,
+                overlap=pair.overlap, num_correspondences=m.num_correspondences, inlier_ratio=m.inlier_ratio,
+                feature_matched=bool(m.feature_matched), rmse=m.rmse, registered=bool(m.registered), rre_deg=m.rre_deg,
+                rte_m=m.rte_m, registrar_success=success, reason=reason, timings=timings, seconds=dt,
+                T_est=None if T_est is None else T_est.tolist(),
+            ))
+            bar.update(1)
+            if (i + 1) % 10 == 0 or i + 1 == len(entries):
+                done = [r for r in results]
+                bar.set_postfix_str(f"RR {100 * np.mean([r.registered for r in done]):.1f}%")
+    per_scene, mean = aggregate([r.scene_name for r in results], [r.metrics() for r in results])
+    report = EvalReport(metadata=str(metadata_path), use_depth=use_depth, metric_config=metric_config, pairs=results,
+                        per_scene=per_scene, mean=mean, seconds=time.perf_counter() - t0)
+    if out_json is not None:
+        report.write_json(out_json)
+    return report

@@ -1,0 +1,126 @@
+"""ONNX export: ORT vs PyTorch at two image sizes and two cloud sizes, metadata, errors, CLI."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+onnx = pytest.importorskip("onnx")
+pytest.importorskip("onnxruntime")
+
+from m23d_infer import graph_io
+from m23d_infer.config import FORMAT_VERSION, MatcherConfig, small_config, tiny_config
+from m23d_infer.errors import ExportError
+from m23d_infer.graph import read_model_info
+
+from m23d.export import VerifyCase, build_metadata, export_checkpoint, export_matcher, relative_error
+from m23d.models import build_matcher, save_checkpoint
+
+SMALL_LIMITS = (20, 26, 29, 33)  # what calibration gives on the synthetic 4k cloud
+
+
+@pytest.fixture(scope="module")
+def small_export(tmp_path_factory):
+    torch.manual_seed(0)
+    cfg = small_config()
+    m = build_matcher(cfg)
+    ckpt = tmp_path_factory.mktemp("export") / "small.pt"
+    save_checkpoint(ckpt, m, SMALL_LIMITS, {"training_data": "random init (test)"})
+    cases = [VerifyCase(240, 320, 3000, 0, seed=1), VerifyCase(160, 240, 2000, 3, seed=2)]
+    report = export_checkpoint(ckpt, ckpt.with_suffix(".onnx"), verify=True, cases=cases)
+    return cfg, report
+
+
+def test_small_model_matches_pytorch_at_two_sizes(small_export):
+    cfg, report = small_export
+    assert report.path.is_file() and report.verified
+    cases = {r.case for r in report.verification}
+    assert len(cases) == 2
+    assert {r.output for r in report.verification} == set(graph_io.OUTPUT_NAMES)
+    shapes = {(r.case, r.output): r.shape for r in report.verification}
+    assert shapes[("240x320, 3000 pts", "pcd_fine")] == (3000, cfg.points.fine_dim)
+    assert shapes[("160x240, 2000 pts, K-3", "img_fine")] == (1, cfg.image.fine_dim, 80, 120)
+    for row in report.verification:
+        assert row.rel_error <= 1e-4, row
+    assert "worst relative error per output" in report.table()
+
+
+def test_metadata_is_readable_by_the_runtime(small_export):
+    cfg, report = small_export
+    info = read_model_info(report.path)
+    assert info.config == cfg
+    assert info.neighbor_limits == SMALL_LIMITS
+    assert info.format_version == FORMAT_VERSION
+    assert info.provenance["training_data"] == "random init (test)"
+    assert info.provenance["export"]["exporter"] == report.exporter
+    assert info.metadata["m23d_image_size"] == "240x320"
+    assert json.loads(info.metadata["m23d_radii_m"]) == pytest.approx(list(cfg.points.radii()))
+    model = onnx.load(str(report.path), load_external_data=False)
+    assert [i.name for i in model.graph.input] == graph_io.input_names(cfg.points.num_stages)
+    assert [o.name for o in model.graph.output] == list(graph_io.OUTPUT_NAMES)
+    dims = [d.dim_param for d in model.graph.input[0].type.tensor_type.shape.dim]
+    assert dims[2:] == ["height", "width"]
+
+
+def test_build_metadata_keys():
+    cfg = tiny_config()
+    meta = build_metadata(cfg, (1, 2, 3, 4), {"training_data": "x"})
+    assert meta[graph_io.META_FORMAT] == str(FORMAT_VERSION)
+    assert json.loads(meta[graph_io.META_NEIGHBOR_LIMITS]) == [1, 2, 3, 4]
+    assert MatcherConfig.from_json(meta[graph_io.META_CONFIG]) == cfg
+    assert meta["m23d_training_data"] == "x"
+    assert json.loads(meta["m23d_matching"])["coarse_topk"] == cfg.matching.coarse_topk
+    assert all(isinstance(v, str) for v in meta.values())
+
+
+def test_relative_error_definition():
+    ref = np.array([0.5, -1.0, 0.25])
+    assert relative_error(ref + np.array([0, 1e-3, 0]), ref) == pytest.approx((1e-3, 1e-3))
+    assert relative_error(np.full(3, np.nan), ref)[1] == float("inf")
+    assert relative_error(ref[:2], ref)[1] == float("inf")
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("tiny") / "tiny.pt"
+    save_checkpoint(path, build_matcher(tiny_config()), (16, 20, 24, 28))
+    return path
+
+
+def test_verification_failure_raises_and_keeps_no_model(tiny_ckpt, tmp_path):
+    out = tmp_path / "t.onnx"
+    with pytest.raises(ExportError, match="disagrees with PyTorch"):
+        export_checkpoint(tiny_ckpt, out, cases=[VerifyCase(160, 160, 600)], tolerance=0.0)
+    assert not out.exists() and (tmp_path / "t.unverified.onnx").exists()
+
+
+def test_bad_arguments(tiny_ckpt, tmp_path):
+    m = build_matcher(tiny_config())
+    with pytest.raises(ExportError, match="unknown exporter"):
+        export_matcher(m, tiny_config(), (1, 1, 1, 1), tmp_path / "x.onnx", exporter="magic")
+    with pytest.raises(ExportError, match="not the given"):
+        export_matcher(m, small_config(), (1, 1, 1, 1), tmp_path / "x.onnx")
+    with pytest.raises(ExportError, match="neighbor_limits"):
+        export_matcher(m, tiny_config(), (1, 1), tmp_path / "x.onnx")
+    with pytest.raises(ExportError, match="opset >= 18"):
+        export_matcher(m, tiny_config(), (1, 1, 1, 1), tmp_path / "x.onnx", exporter="dynamo", opset=17)
+
+
+def test_cli_export(tiny_ckpt, tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from m23d.cli.export_cmd import export
+
+    app = typer.Typer()
+    app.command()(export)
+    app.command("noop")(lambda: None)  # two commands: typer keeps "export" as a sub-command
+    runner = CliRunner()
+    out = tmp_path / "cli.onnx"
+    res = runner.invoke(app, ["export", str(tiny_ckpt), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    assert out.is_file() and "rel err" in res.stdout
+    res = runner.invoke(app, ["export", str(tmp_path / "missing.pt"), "--no-verify"])
+    assert res.exit_code == 2
+    assert "does not exist" in res.output and "Traceback" not in res.output

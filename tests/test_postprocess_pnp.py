@@ -1,0 +1,79 @@
+"""PnP + RANSAC on synthetic correspondences."""
+import importlib.util
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from m23d_infer.config import MatchingConfig
+from m23d_infer.errors import ConfigError
+from m23d_infer.postprocess import pnp
+
+_spec = importlib.util.spec_from_file_location("bench_pnp", Path(__file__).parents[1] / "bench" / "bench_pnp.py")
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_pose_with_80_percent_outliers(seed):
+    rng = np.random.default_rng(seed)
+    pix, pts, R, t, inl = bench.synthetic(1000, 0.8, rng)
+    cfg = MatchingConfig()
+    res = pnp.solve_pnp(pix, pts, bench.K, None, cfg, seed=seed)
+    assert res.success and res.reason == "" and res.method == cfg.pnp_method
+    rot, trans = bench.pose_errors(res.R, res.t, R, t)
+    assert rot < 1.0 and trans < 0.01, (rot, trans)
+    assert res.inliers.shape == (1000,) and res.inliers.dtype == bool
+    assert (res.inliers & inl).sum() >= 0.95 * inl.sum()
+    assert (res.inliers & ~inl).sum() <= 0.05 * (~inl).sum()  # random outliers rarely fall within 8 px
+    np.testing.assert_allclose(res.T_cam_from_cloud[:3, :3], res.R)
+    # deterministic: same inputs, same seed -> same pose, bit for bit
+    again = pnp.solve_pnp(pix, pts, bench.K, None, cfg, seed=seed)
+    np.testing.assert_array_equal(again.R, res.R)
+    np.testing.assert_array_equal(again.t, res.t)
+    np.testing.assert_array_equal(again.inliers, res.inliers)
+
+
+def test_classic_method_selectable():
+    rng = np.random.default_rng(3)
+    pix, pts, R, t, _ = bench.synthetic(300, 0.5, rng)
+    res = pnp.solve_pnp(pix, pts, bench.K, np.zeros(5), MatchingConfig(pnp_iterations=2000), method="p3p")
+    assert res.success and bench.pose_errors(res.R, res.t, R, t)[0] < 1.0
+    with pytest.raises(ConfigError):
+        pnp.solve_pnp(pix, pts, bench.K, None, MatchingConfig(pnp_method="nope"))
+
+
+def test_failures_have_reasons():
+    cfg = MatchingConfig()
+    rng = np.random.default_rng(4)
+    pix, pts, *_ = bench.synthetic(100, 0.0, rng)
+    res = pnp.solve_pnp(pix[:3], pts[:3], bench.K, None, cfg)
+    assert not res.success and "at least" in res.reason and res.inliers.shape == (3,)
+    line = np.linspace([0, 0, 2], [1, 1, 3], 50)
+    res = pnp.solve_pnp(pix[:50], line, bench.K, None, cfg)
+    assert not res.success and "collinear" in res.reason
+    same = np.tile(pts[:1], (50, 1))
+    assert "identical" in pnp.solve_pnp(pix[:50], same, bench.K, None, cfg).reason
+    bad = pix.copy()
+    bad[3] = np.nan
+    assert "NaN" in pnp.solve_pnp(bad, pts, bench.K, None, cfg).reason
+    assert "pixels but" in pnp.solve_pnp(pix[:10], pts[:12], bench.K, None, cfg).reason
+    # pure noise: no consistent pose (or too few inliers), never an exception
+    noise = pnp.solve_pnp(rng.uniform(0, 640, (200, 2)), rng.normal(size=(200, 3)) + [0, 0, 4], bench.K, None,
+                          MatchingConfig(pnp_reprojection_px=0.01, min_correspondences=20))
+    assert not noise.success and noise.reason
+
+
+def test_cv2_error_is_caught(monkeypatch):
+    pix, pts, *_ = bench.synthetic(100, 0.0, np.random.default_rng(5))
+    # a distortion vector of a length OpenCV rejects is reported, not raised
+    res = pnp.solve_pnp(pix, pts, bench.K, np.zeros(3), MatchingConfig())
+    assert not res.success and "OpenCV could not solve PnP" in res.reason and "Assertion" in res.reason
+
+    def boom(*args, **kwargs):
+        raise cv2.error("OpenCV(5.1) error: (-215:Assertion failed) npoints >= 4")
+
+    monkeypatch.setattr(pnp, "_ransac", boom)
+    res = pnp.solve_pnp(pix, pts, bench.K, None, MatchingConfig())
+    assert not res.success and "OpenCV could not solve PnP" in res.reason

@@ -1,0 +1,216 @@
+"""End to end: train `tiny` on a toy split with every mask strategy, save, resume, export; bad input."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from m23d_infer.config import get_config
+from m23d_infer.dataset import write_metadata
+from m23d_infer.errors import ConfigError, DataError, TrainingError
+from m23d.train import MASK_STRATEGIES, TrainConfig, train
+from m23d.train.toy_data import write_box_room_split
+
+FAST = dict(points_cap=1500, rl_warmup_epochs=0, imae_start_epoch=0, progress=False, num_threads=1, seed=3)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """The CPU is shared: one torch thread is much faster than two fighting ones."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return write_box_room_split(tmp_path_factory.mktemp("toy"), num_train=2, num_val=1, num_points=1500, seed=0)
+
+
+def _tensors_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _onnx_matches_matcher(onnx_path, matcher) -> None:
+    """The exported initializers are exactly the matcher's parameters and persistent buffers (kernel points
+    included), nothing else: their element counts agree once identical tensors (which the exporter
+    deduplicates) are counted once, and every matcher tensor is found among them."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(onnx_path))
+    key = lambda a: (str(a.dtype), np.sort(np.asarray(a).ravel()).tobytes())  # noqa: E731 (reshape/transpose-proof)
+    init_keys = {key(numpy_helper.to_array(i)) for i in model.graph.initializer}
+    total = sum(int(np.prod(i.dims)) for i in model.graph.initializer)
+    seen, expected = set(), 0
+    for name, t in matcher.state_dict().items():
+        a = t.detach().cpu().numpy()
+        assert key(a) in init_keys, f"{name} is not in the exported graph"
+        exact = (str(a.dtype), a.shape, a.tobytes())  # the exporter keeps one copy of identical tensors
+        if exact not in seen:
+            seen.add(exact)
+            expected += t.numel()
+    assert total == expected
+    assert any("kernel_points" in n for n, _ in matcher.named_buffers())
+    assert not any(("mae" in i.name or "policy" in i.name or "aux" in i.name) for i in model.graph.initializer)
+
+
+@pytest.mark.parametrize("strategy", MASK_STRATEGIES)
+def test_every_strategy_trains_saves_and_exports_without_aux(toy, tmp_path, strategy):
+    from m23d.export import export_checkpoint
+    from m23d.models import load_checkpoint
+
+    out = tmp_path / "run"
+    res = train(toy, out, config="tiny", train_cfg=TrainConfig(epochs=1, mask_strategy=strategy, **FAST))
+    assert res.step == 2 and res.epoch == 1 and (out / "last.pt").is_file()
+    rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    for term in ("loss", "L_d", "L_coarse", "L_fine", "L_pmae", "L_imae", "L_t"):
+        assert all(math.isfinite(r[term]) for r in rows)
+    if strategy == "none":
+        assert all(r["L_pmae"] == 0 and r["L_imae"] == 0 for r in rows)
+    else:
+        assert all(r["L_pmae"] > 0 and r["L_imae"] > 0 for r in rows)
+    val = json.loads((out / "val_log.jsonl").read_text().splitlines()[-1])
+    assert {"IR", "FMR", "RR"} <= set(val) and val["epoch"] == 1
+
+    ckpt = load_checkpoint(out / "last.pt")
+    aux = ckpt.train_state["aux_model"]
+    assert (len(aux) == 0) == (strategy == "none")
+    assert ("policy.image.mlp.0.weight" in aux) == (strategy in ("rl", "srlm"))
+    assert not any(k.startswith(("aux", "point_mae", "image_mae", "policy")) for k in ckpt.matcher.state_dict())
+    onnx_path = tmp_path / "m.onnx"
+    export_checkpoint(out / "last.pt", onnx_path, verify=False)
+    _onnx_matches_matcher(onnx_path, ckpt.matcher)
+
+
+def test_resume_equals_an_uninterrupted_run(toy, tmp_path):
+    from m23d.models import load_checkpoint
+
+    cfg = TrainConfig(epochs=2, mask_strategy="srlm", checkpoint_every=1, **FAST)
+    full = train(toy, tmp_path / "full", config="tiny", train_cfg=cfg.replace(max_steps=3))
+    part = train(toy, tmp_path / "part", config="tiny", train_cfg=cfg.replace(max_steps=2))
+    assert part.step == 2
+    resumed = train(toy, tmp_path / "part", config="tiny", train_cfg=cfg.replace(max_steps=3), resume=tmp_path / "part")
+    assert resumed.step == full.step == 3 and resumed.epoch == full.epoch == 1
+    a, b = load_checkpoint(full.checkpoint), load_checkpoint(resumed.checkpoint)
+    assert _tensors_equal(a.matcher.state_dict(), b.matcher.state_dict())
+    assert _tensors_equal(a.train_state["aux_model"], b.train_state["aux_model"])
+    assert a.train_state["reward_baseline"] == b.train_state["reward_baseline"]
+    assert a.train_state["scheduler"] == b.train_state["scheduler"]
+    sa, sb = a.train_state["optimizer"]["state"], b.train_state["optimizer"]["state"]
+    assert sa.keys() == sb.keys() and all(_tensors_equal(sa[k], sb[k]) for k in sa)
+    la = (tmp_path / "full" / "train_log.jsonl").read_text().splitlines()
+    lb = (tmp_path / "part" / "train_log.jsonl").read_text().splitlines()
+    strip = lambda rows: [{k: v for k, v in json.loads(r).items() if k != "seconds"} for r in rows]  # noqa: E731
+    assert strip(la) == strip(lb)
+    assert a.neighbor_limits == b.neighbor_limits and a.provenance["steps"] == 3
+
+
+def test_bad_input_is_refused_before_training(toy, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    write_metadata(empty / "train.pkl", [])
+    with pytest.raises(DataError, match="no pairs"):
+        train(empty, tmp_path / "r0", config="tiny", train_cfg=TrainConfig(**FAST))
+    with pytest.raises(DataError, match="no train.pkl"):
+        train(tmp_path, tmp_path / "r1", config="tiny", train_cfg=TrainConfig(**FAST))
+    with pytest.raises(ConfigError, match="unknown config"):
+        train(toy, tmp_path / "r2", config="huge", train_cfg=TrainConfig(**FAST))
+    with pytest.raises(ConfigError, match="mask strategy"):
+        TrainConfig(mask_strategy="magic")
+    base = TrainConfig(max_steps=1, mask_strategy="random", **FAST)
+    train(toy, tmp_path / "r3", config="tiny", train_cfg=base)
+    with pytest.raises(ConfigError, match="config 'tiny', not 'small'"):
+        train(toy, tmp_path / "r3", config="small", train_cfg=base, resume=tmp_path / "r3")
+    with pytest.raises(ConfigError, match="mask_strategy='random'"):
+        train(toy, tmp_path / "r3", config="tiny", train_cfg=base.replace(mask_strategy="srlm"), resume=tmp_path / "r3")
+    assert not (tmp_path / "r0").exists() and not (tmp_path / "r2").exists()
+
+
+def test_nan_loss_stops_with_step_and_term_after_saving(toy, tmp_path, monkeypatch):
+    from m23d.models import load_checkpoint
+    from m23d.train import wrapper
+
+    real = wrapper.fine_matching_loss
+    calls = {"n": 0}
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        loss = real(*args, **kwargs)
+        return loss * float("nan") if calls["n"] == 2 else loss
+
+    monkeypatch.setattr(wrapper, "fine_matching_loss", flaky)
+    cfg = TrainConfig(epochs=3, mask_strategy="none", **FAST)
+    with pytest.raises(TrainingError, match=r"'L_fine'.*step 1") as err:
+        train(toy, tmp_path / "nan", config="tiny", train_cfg=cfg)
+    assert "last good state" in str(err.value)
+    ckpt = load_checkpoint(tmp_path / "nan" / "last.pt")
+    assert ckpt.train_state["step"] == 1
+    assert all(torch.isfinite(v).all() for v in ckpt.matcher.state_dict().values())
+
+
+def test_table_iv_switches_build_the_right_modules():
+    from m23d.models import build_matcher
+    from m23d.train.wrapper import M23DTrainModel
+
+    cfg = get_config("tiny")
+    def aux(**kw):
+        return set(M23DTrainModel(build_matcher(cfg), cfg, TrainConfig(**kw)).aux)
+    assert aux() == {"point_mae", "image_mae", "policy"}
+    assert aux(image_mae=False) == {"point_mae", "policy"}  # Table IV F2
+    assert aux(point_mae=False) == {"image_mae", "policy"}  # F1
+    assert aux(mask_strategy="similarity") == {"point_mae", "image_mae"}
+    assert aux(mask_strategy="none") == set()  # BL / Table V M1
+    m = M23DTrainModel(build_matcher(cfg), cfg, TrainConfig(cross_modal=False))
+    assert m.aux["image_mae"].cross is None  # F3
+
+
+def test_mae_losses_fall_when_overfitting_one_pair(toy):
+    from m23d.models import build_matcher
+    from m23d.train.dataset import PairDataset, find_split
+    from m23d.train.wrapper import M23DTrainModel, StepContext
+
+    cfg = get_config("tiny")
+    tc = TrainConfig(mask_strategy="similarity", **FAST)
+    ds = PairDataset(find_split(toy, "train"), cfg, tc, neighbor_limits=(4, 10, 26, 40), augment=False)
+    sample = ds.load(0)
+    torch.manual_seed(0)
+    model = M23DTrainModel(build_matcher(cfg), cfg, tc)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    hist = []
+    for step in range(30):
+        out = model(sample, StepContext(0, step, torch.Generator().manual_seed(0)))
+        opt.zero_grad()
+        out.loss.backward()
+        opt.step()
+        hist.append((out.terms["L_pmae"].item(), out.terms["L_imae"].item(), out.terms["L_d"].item()))
+    h = np.array(hist)
+    first, last = h[:3].mean(0), h[-3:].mean(0)
+    assert last[0] < 0.7 * first[0], h[:, 0]
+    assert last[1] < 0.7 * first[1], h[:, 1]
+    assert last[2] < first[2]
+
+
+def test_cli_train_and_one_line_error(toy, tmp_path):
+    from typer.testing import CliRunner
+
+    from m23d.cli.app import app
+
+    runner = CliRunner()
+    args = ["train", "--config", "tiny", "--data", str(toy), "--out", str(tmp_path / "cli"), "--max-steps", "1",
+            "--no-progress", "--threads", "1", "--mask-strategy", "random", "--set", "points_cap=1500"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["steps"] == 1
+    res = runner.invoke(app, args + ["--resume", str(tmp_path / "cli"), "--max-steps", "2"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["steps"] == 2
+    bad = runner.invoke(app, ["train", "--config", "nope", "--data", str(toy), "--out", str(tmp_path / "x"),
+                              "--no-progress"])
+    assert bad.exit_code == 2
+    assert "unknown config 'nope'" in bad.output and len(bad.output.strip().splitlines()) == 1

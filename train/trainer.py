@@ -1,0 +1,439 @@
+"""The training loop: ``train(data, out, config, train_cfg, resume)``.
+
+    from m23d.train import TrainConfig, train
+    result = train("data/synth-v1/metadata", "runs/small", config="small",
+                   train_cfg=TrainConfig(epochs=40, mask_strategy="srlm"))
+
+What it does (issue 4, DESIGN.md §4):
+
+* reads ``<data>/train.pkl`` (or ``<data>/metadata/train.pkl``) and, when present,
+  ``val.pkl``; refuses an empty split, an unknown config name, or a resume from
+  a checkpoint of another config / another set of training-only modules, before
+  anything is trained;
+* calibrates the neighbour limits on the training clouds (stored in every checkpoint);
+* Adam (lr, weight decay) with an exponential decay per epoch; batch size 1;
+* logs every loss term of every step to ``<out>/train_log.jsonl`` and shows a
+  progress bar with live losses; validates after every epoch (IR / FMR / RR of
+  the eager model's outputs through the runtime's numpy matching and PnP,
+  ``m23d_infer.metrics``) into ``<out>/val_log.jsonl``;
+* checkpoints (atomic) every ``checkpoint_every`` steps, after every epoch and
+  at the end: ``<out>/checkpoints/step-NNNNNNNN.pt`` and ``<out>/last.pt``;
+* resumes exactly: model, aux modules, optimiser, scheduler, step, epoch,
+  position in the epoch, reward baseline and RNG states; the data order and
+  augmentation are functions of (seed, epoch, index) and the per-step sampling
+  of (seed, step), so an interrupted and resumed run equals an uninterrupted one;
+* stops with ``TrainingError`` naming the step and the loss term when a loss
+  goes NaN/Inf, after writing the last good state to ``<out>/last.pt``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from m23d_infer.config import MatcherConfig, get_config
+from m23d_infer.errors import ConfigError, DataError, TrainingError
+from m23d_infer.metrics import aggregate, pair_metrics
+from m23d_infer.postprocess.matching import coarse_match, fine_match
+from m23d_infer.postprocess.pnp import solve_pnp
+from m23d_infer.preprocess.pyramid import calibrate_neighbor_limits
+from m23d_infer.progress import progress_bar
+from m23d.models import build_matcher, load_checkpoint, save_checkpoint
+from m23d.train.config import TrainConfig
+from m23d.train.dataset import PairDataset, TrainSample, find_split
+from m23d.train.losses import coarse_matching_loss
+from m23d.train.wrapper import LOSS_TERMS, M23DTrainModel, StepContext, finite_terms
+
+__all__ = ["train", "TrainResult", "validate", "resolve_device", "resumed_train_config", "TRAIN_STATE_VERSION"]
+
+#: Version of the train_state layout inside checkpoints.
+TRAIN_STATE_VERSION = 1
+LAST = "last.pt"
+
+
+@dataclass
+class TrainResult:
+    """What a run produced.
+
+    Attributes:
+        checkpoint: the final checkpoint (``<out>/last.pt``).
+        step, epoch: optimiser steps done, epochs completed.
+        last_terms: the last step's loss terms (floats).
+        validation: one dict per validation pass (epoch, step, IR, FMR, RR, ...).
+        neighbor_limits: the calibrated limits.
+        seconds_per_step: mean wall time of the steps of this call (data loading included).
+    """
+
+    checkpoint: Path
+    step: int
+    epoch: int
+    last_terms: dict[str, float] = field(default_factory=dict)
+    validation: list[dict] = field(default_factory=list)
+    neighbor_limits: tuple[int, ...] = ()
+    seconds_per_step: float = float("nan")
+
+
+def resolve_device(name: str) -> torch.device:
+    """"auto" -> CUDA when available else CPU; anything else as given (ConfigError when unavailable)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except RuntimeError as exc:
+        raise ConfigError(f"unknown device {name!r}: {exc}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {name!r} requested but CUDA is not available; use --device cpu")
+    return dev
+
+
+def _step_generator(seed: int, step: int) -> torch.Generator:
+    return torch.Generator().manual_seed((int(seed) * 1_000_003 + int(step) * 7_919 + 12_345) % (2**63 - 1))
+
+
+def _epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
+    return np.random.default_rng([int(seed), int(epoch), 7]).permutation(n)
+
+
+def _to_float_dict(d: dict[str, Any]) -> dict[str, float]:
+    return {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in d.items()}
+
+
+# ---------------------------------------------------------------------- validation
+@torch.no_grad()
+def validate(
+    model: M23DTrainModel,
+    dataset: PairDataset,
+    device: torch.device,
+    use_depth: bool = False,
+    seed: int = 0,
+) -> dict[str, float]:
+    """IR / FMR / RR (and RRE / RTE, validation coarse loss) of the eager matcher on a split.
+
+    The matcher's outputs go through the runtime's numpy coarse/fine matching and
+    PnP (``m23d_infer.postprocess``) and the published metrics (``m23d_infer.metrics``,
+    per scene then across scenes). Without ``use_depth`` every image node is a
+    candidate, as at inference on an RGB image; the depth is always used by IR.
+    """
+    cfg = model.cfg
+    was_training = model.training
+    model.eval()
+    metrics, scenes, losses = [], [], []
+    try:
+        for i in range(len(dataset)):
+            s = dataset.load(i, 0).to(device)
+            img_coarse, img_fine, pcd_coarse, pcd_fine = model.matcher(*s.graph_inputs())
+            losses.append(float(coarse_matching_loss(img_coarse, pcd_coarse, s.coarse_gt, model.tcfg)))
+            img_valid = s.img_node_valid if use_depth else None
+            coarse = coarse_match(
+                img_coarse.cpu().numpy(), pcd_coarse.cpu().numpy(), img_valid, s.point_patches.node_valid, cfg.matching
+            )
+            fine = fine_match(img_fine[0].cpu().numpy(), pcd_fine.cpu().numpy(), coarse, s.image_patches,
+                              s.point_patches, cfg.matching)
+            points0 = s.pyramid.points[0]
+            matched = points0[fine.point_indices]
+            pnp = solve_pnp(fine.pixels, matched, s.K, None, cfg.matching, seed)
+            T_est = pnp.T_cam_from_cloud if pnp.success else None
+            metrics.append(pair_metrics(fine.pixels, matched, T_est, s.T_cam_from_cloud, points0, s.depth, s.K))
+            scenes.append(s.scene_name)
+    finally:
+        model.train(was_training)
+    _, mean = aggregate(scenes, metrics)
+    return {
+        "pairs": float(mean.pairs), "IR": mean.ir, "FMR": mean.fmr, "RR": mean.rr,
+        "RRE_deg": mean.rre_deg, "RTE_m": mean.rte_m, "val_L_coarse": float(np.mean(losses)),
+        "correspondences": float(np.mean([m.num_correspondences for m in metrics])),
+    }
+
+
+# ---------------------------------------------------------------------- checkpoints
+def _rng_state() -> dict[str, Any]:
+    state = {"torch": torch.get_rng_state(), "python": list(random.getstate()[1])}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    if "torch" in state:
+        torch.set_rng_state(state["torch"])
+    if "python" in state:
+        random.setstate((3, tuple(int(v) for v in state["python"]), None))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+@dataclass
+class _Progress:
+    step: int = 0  # optimiser steps done
+    epoch: int = 0  # current epoch
+    position: int = 0  # pairs of the current epoch done
+    reward_baseline: float | None = None
+
+
+def _save(
+    out: Path, model: M23DTrainModel, limits, tcfg: TrainConfig, opt, sched, prog: _Progress, provenance: dict,
+    keep_step_file: bool = True,
+) -> Path:
+    train_state = {
+        "version": TRAIN_STATE_VERSION,
+        "train_config": tcfg.to_dict(),
+        "aux_model": {k: v.detach().cpu() for k, v in model.aux.state_dict().items()},
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "step": prog.step,
+        "epoch": prog.epoch,
+        "position": prog.position,
+        "reward_baseline": prog.reward_baseline,
+        "rng": _rng_state(),
+    }
+    prov = dict(provenance)
+    prov.update({"steps": prog.step, "epochs_completed": prog.epoch, "mask_strategy": tcfg.mask_strategy})
+    last = out / LAST
+    save_checkpoint(last, model.matcher, limits, provenance=prov, train_state=train_state)  # atomic
+    if keep_step_file:
+        ckdir = out / "checkpoints"
+        ckdir.mkdir(parents=True, exist_ok=True)
+        step_file = ckdir / f"step-{prog.step:08d}.pt"
+        tmp = step_file.with_name(step_file.name + ".tmp")
+        shutil.copyfile(last, tmp)
+        os.replace(tmp, step_file)
+        if tcfg.keep_checkpoints > 0:
+            old = sorted(ckdir.glob("step-*.pt"))[: -tcfg.keep_checkpoints]
+            for f in old:
+                f.unlink(missing_ok=True)
+    return last
+
+
+def _resume_path(resume: str | os.PathLike) -> Path:
+    p = Path(resume)
+    if p.is_dir():
+        p = p / LAST
+    if not p.is_file():
+        raise TrainingError(f"cannot resume: checkpoint {p} does not exist")
+    return p
+
+
+#: TrainConfig fields a resume may change (the rest must equal the checkpoint's).
+RESUME_OVERRIDABLE = (
+    "epochs", "max_steps", "checkpoint_every", "keep_checkpoints", "device", "num_threads", "progress", "max_val_pairs",
+)
+
+
+def _merge_resumed(saved: TrainConfig, requested: TrainConfig | None) -> TrainConfig:
+    """The saved config with the requested ``RESUME_OVERRIDABLE`` fields; any other difference is an error."""
+    if requested is None:
+        return saved
+    a, b = saved.to_dict(), requested.to_dict()
+    fixed = {k: (a[k], b[k]) for k in a if k not in RESUME_OVERRIDABLE and a[k] != b[k]}
+    if fixed:
+        raise ConfigError(
+            "cannot resume: a resumed run continues exactly, but these settings differ from the checkpoint's: "
+            + ", ".join(f"{k}={x!r} (requested {y!r})" for k, (x, y) in sorted(fixed.items()))
+        )
+    return saved.replace(**{k: b[k] for k in RESUME_OVERRIDABLE})
+
+
+def resumed_train_config(resume: str | os.PathLike) -> TrainConfig:
+    """The TrainConfig stored in a checkpoint (file or run folder), to build a resume request from."""
+    ckpt = load_checkpoint(_resume_path(resume))
+    ts = ckpt.train_state
+    if not isinstance(ts, dict) or "train_config" not in ts:
+        raise ConfigError(f"cannot resume from {resume}: it holds no training state; it can only be exported")
+    return TrainConfig.from_dict(ts["train_config"])
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log lines of steps after ``step`` (written by a run that was interrupted after its last checkpoint)."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if int(json.loads(line).get("step", 0)) <= step:
+                keep.append(line)
+        except (ValueError, AttributeError):
+            continue
+    path.write_text("".join(k + "\n" for k in keep))
+
+
+# ---------------------------------------------------------------------- the loop
+def train(
+    data: str | os.PathLike,
+    out: str | os.PathLike,
+    config: str | MatcherConfig = "small",
+    train_cfg: TrainConfig | None = None,
+    resume: str | os.PathLike | None = None,
+    log: Callable[[str], None] | None = None,
+) -> TrainResult:
+    """Train (or continue training) the matcher with the full M23D objective.
+
+    Args:
+        data: metadata folder holding ``train.pkl`` (and optionally ``val.pkl``), or a
+            ``.../metadata`` parent (2D3D-MATR layout).
+        out: run folder (logs, checkpoints).
+        config: matcher preset name or config.
+        train_cfg: training settings (default ``TrainConfig()``).
+        resume: a checkpoint file or run folder (its ``last.pt``) to continue from. With
+            ``train_cfg`` None the checkpoint's settings are used; otherwise ``train_cfg`` may
+            differ from them only in ``RESUME_OVERRIDABLE`` (epochs, max_steps, ...); see
+            ``resumed_train_config``.
+        log: called with one-line messages (default: print to stderr when progress is on).
+
+    Returns:
+        TrainResult.
+
+    Raises:
+        ConfigError: unknown config name, incompatible resume.
+        DataError: no training split / an empty split.
+        TrainingError: a loss became NaN/Inf (after saving the last good state).
+    """
+    import sys
+
+    cfg = get_config(config) if isinstance(config, str) else config
+    tcfg = train_cfg or TrainConfig()
+    out = Path(out)
+    train_pkl = find_split(data, "train")
+    if train_pkl is None:
+        raise DataError(f"no train.pkl in {data} (nor in {Path(data) / 'metadata'}); expected 2D3D-MATR metadata")
+    val_pkl = find_split(data, "val")
+
+    ckpt = None
+    if resume is not None:
+        ckpt = load_checkpoint(_resume_path(resume))
+        if ckpt.config.to_dict() != cfg.to_dict():
+            raise ConfigError(
+                f"cannot resume: the checkpoint was trained with config {ckpt.config.name!r}, not {cfg.name!r} "
+                "(pass the same --config)"
+            )
+        ts = ckpt.train_state
+        if not isinstance(ts, dict) or "train_config" not in ts or ts.get("version") != TRAIN_STATE_VERSION:
+            raise ConfigError("cannot resume: the checkpoint holds no (compatible) training state; it can only be exported")
+        tcfg = _merge_resumed(TrainConfig.from_dict(ts["train_config"]), train_cfg)
+    say = log or ((lambda m: print(m, file=sys.stderr)) if tcfg.progress else (lambda m: None))
+
+    train_ds = PairDataset(train_pkl, cfg, tcfg, augment=True)
+    val_ds = PairDataset(val_pkl, cfg, tcfg, augment=False, max_pairs=tcfg.max_val_pairs) if val_pkl else None
+    if ckpt is not None:
+        limits = ckpt.neighbor_limits
+    else:
+        limits = calibrate_neighbor_limits(train_ds.calibration_clouds(tcfg.calibration_pairs), cfg.points)
+        say(f"neighbour limits calibrated on {min(len(train_ds), tcfg.calibration_pairs)} training clouds: {limits}")
+    train_ds.neighbor_limits = limits
+    if val_ds is not None:
+        val_ds.neighbor_limits = limits
+
+    device = resolve_device(tcfg.device)
+    if tcfg.num_threads is not None:
+        torch.set_num_threads(int(tcfg.num_threads))
+    torch.manual_seed(tcfg.seed)
+    random.seed(tcfg.seed)
+    matcher = ckpt.matcher if ckpt is not None else build_matcher(cfg)
+    model = M23DTrainModel(matcher, cfg, tcfg).to(device)
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tcfg.lr_decay)
+    prog = _Progress()
+    out.mkdir(parents=True, exist_ok=True)
+    train_log, val_log = out / "train_log.jsonl", out / "val_log.jsonl"
+    if ckpt is not None:
+        ts = ckpt.train_state
+        try:
+            model.aux.load_state_dict(ts["aux_model"], strict=True)
+            opt.load_state_dict(ts["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise ConfigError(f"cannot resume: the checkpoint's training state does not fit this model: {exc}") from None
+        sched.load_state_dict(ts["scheduler"])
+        prog = _Progress(int(ts["step"]), int(ts["epoch"]), int(ts["position"]), ts.get("reward_baseline"))
+        _set_rng_state(ts.get("rng", {}))
+        _truncate_log(train_log, prog.step)
+        say(f"resumed from {resume} at step {prog.step} (epoch {prog.epoch}, pair {prog.position})")
+    (out / "train_config.json").write_text(json.dumps({"matcher": cfg.to_dict(), "train": tcfg.to_dict()}, indent=2))
+    provenance = {
+        "trained_by": "m23d train",
+        "train_data": str(train_pkl),
+        "train_pairs": len(train_ds),
+        "seed": tcfg.seed,
+        "train_config": tcfg.to_dict(),
+    }
+
+    n = len(train_ds)
+    total_steps = tcfg.epochs * n if tcfg.max_steps is None else min(tcfg.epochs * n, tcfg.max_steps)
+    validation: list[dict] = []
+    last_terms: dict[str, float] = {}
+    step_times: list[float] = []
+
+    def save(keep_step_file: bool = True) -> Path:
+        return _save(out, model, limits, tcfg, opt, sched, prog, provenance, keep_step_file)
+
+    with progress_bar(total=total_steps, desc=f"train {cfg.name}", unit="step", enabled=tcfg.progress) as bar:
+        bar.update(min(prog.step, total_steps))
+        while prog.epoch < tcfg.epochs and prog.step < total_steps:
+            order = _epoch_order(tcfg.seed, prog.epoch, n)
+            while prog.position < n and prog.step < total_steps:
+                t0 = time.perf_counter()
+                index = int(order[prog.position])
+                sample = train_ds.load(index, prog.epoch).to(device)
+                ctx = StepContext(prog.epoch, prog.step, _step_generator(tcfg.seed, prog.step), prog.reward_baseline)
+                result = model(sample, ctx)
+                bad = finite_terms(result.terms)
+                if bad is None:
+                    opt.zero_grad(set_to_none=True)
+                    result.loss.backward()
+                    if not all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None):
+                        bad = "gradient"
+                if bad is not None:
+                    path = save(keep_step_file=False)
+                    raise TrainingError(
+                        f"loss term {bad!r} became {float(result.terms.get(bad, result.loss).detach())} at step "
+                        f"{prog.step} (epoch {prog.epoch}, pair {index} {sample.scene_name}); the last good state "
+                        f"(after step {prog.step}) is saved in {path}"
+                    )
+                opt.step()
+                if result.reward is not None:
+                    m = tcfg.rl_baseline_momentum
+                    b = prog.reward_baseline
+                    prog.reward_baseline = result.reward if b is None else m * b + (1 - m) * result.reward
+                prog.step += 1
+                prog.position += 1
+                dt = time.perf_counter() - t0
+                step_times.append(dt)
+                last_terms = _to_float_dict(result.terms)
+                row = {"step": prog.step, "epoch": prog.epoch, "pair": index, "lr": opt.param_groups[0]["lr"],
+                       "seconds": dt, **last_terms, **result.stats}
+                with open(train_log, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+                bar.update(1)
+                bar.set_postfix_str(" ".join(f"{k}={last_terms[k]:.3f}" for k in LOSS_TERMS if k in last_terms))
+                if prog.position >= n:  # end of epoch
+                    sched.step()
+                    prog.epoch += 1
+                    prog.position = 0
+                    if val_ds is not None:
+                        v = validate(model, val_ds, device, tcfg.val_use_depth, tcfg.seed)
+                        v = {"epoch": prog.epoch, "step": prog.step, **v}
+                        validation.append(v)
+                        with open(val_log, "a") as f:
+                            f.write(json.dumps(v) + "\n")
+                        say(f"epoch {prog.epoch}: IR {v['IR']:.3f}  FMR {v['FMR']:.3f}  RR {v['RR']:.3f}")
+                    save()
+                elif prog.step % tcfg.checkpoint_every == 0:
+                    save()
+    final = save()
+    return TrainResult(
+        checkpoint=final,
+        step=prog.step,
+        epoch=prog.epoch,
+        last_terms=last_terms,
+        validation=validation,
+        neighbor_limits=tuple(limits),
+        seconds_per_step=float(np.mean(step_times)) if step_times else float("nan"),
+    )

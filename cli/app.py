@@ -45,12 +45,19 @@ def register(
     from m23d_infer import Registrar
     from m23d_infer.io.readers import read_cloud, read_depth, read_image, read_intrinsics
 
+    import warnings
+
+    dist = _parse_distortion(distortion)
     img = read_image(image)
     pts = read_cloud(cloud)
     K = read_intrinsics(intrinsics)
     dep = read_depth(depth, depth_scale) if depth is not None else None
     registrar = Registrar(model=model, num_threads=threads, seed=seed)
-    result = registrar.register(img, pts, K, depth=dep, dist=_parse_distortion(distortion))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        result = registrar.register(img, pts, K, depth=dep, dist=dist)
+    for w in caught:  # one line each on stderr (e.g. dropped NaN points), not Python's two-line format
+        typer.echo(f"warning: {w.message}", err=True)
     text = json.dumps(result.to_dict(), indent=2)
     typer.echo(text)
     if json_out is not None:

@@ -21,7 +21,13 @@ def eval_command(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register every pair of a split and print IR / FMR / RR / RRE / RTE per scene and their mean."""
+    from m23d_infer.dataset import check_files, metadata_root, read_metadata
     from m23d_infer.evaluate import evaluate
+
+    # check the split first: a missing file is reported before the model is loaded
+    entries = read_metadata(metadata)
+    check_files(entries[:limit] if limit is not None else entries, root if root is not None else metadata_root(metadata))
+
     from m23d_infer.registrar import Registrar
 
     registrar = Registrar(model=model, num_threads=threads)

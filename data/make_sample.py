@@ -7,7 +7,8 @@ The scene comes from a held-out seed (``SYNTH_V1.sample_seed()``, used by no
 benchmark scene), rendered at the small config's 240x320 with the benchmark's
 sensor settings. The pair is a fused fragment (25 frames, 2.5 cm voxels) and an
 image from a *different* block of the same sequence with overlap in
-[0.5, 0.85], the one with the largest camera rotation relative to the fragment frame.
+[0.5, 0.85]: among the images showing >= 6 materials (furniture rather than a
+bare wall), the one with the largest camera rotation relative to the fragment frame.
 
 Files: ``image.png`` (RGB), ``depth.png`` (mm, uint16; optional input),
 ``cloud.ply`` (binary little-endian float32 x y z, the fragment frame, metres),
@@ -32,8 +33,17 @@ from m23d_infer.dataset import DEPTH_SCALE, atomic_write_bytes
 from m23d_infer.errors import DataError
 from m23d_infer.metrics import rotation_error_deg
 
-SAMPLE_FRAMES = 150  # 6 blocks of 25
+SAMPLE_FRAMES = 300  # 12 blocks of 25, as in synth-v1
+MIN_RICHNESS = 6  # prefer images showing at least this many materials (furniture, not a bare wall)
 OVERLAP_RANGE = (0.5, 0.85)
+
+
+def _richness(frame, layout) -> int:
+    """Number of materials covering >= 1 % of the frame (a view of furniture, not of a bare wall)."""
+    tri = frame.hits.triangle
+    mats = layout.mesh.material[tri[tri >= 0]]
+    counts = np.bincount(mats, minlength=len(layout.materials))
+    return int(np.count_nonzero(counts >= 0.01 * tri.size))
 
 
 def ply_bytes(points: np.ndarray, comment: str = "") -> bytes:
@@ -95,11 +105,12 @@ def make_sample(out: str | Path, preview: str | Path | None = None, recipe: Benc
             if not OVERLAP_RANGE[0] <= ov <= OVERLAP_RANGE[1]:
                 continue
             rot = rotation_error_deg(T_frag_from_img[:3, :3], np.eye(3))
-            if best is None or rot > best[0]:
-                best = (rot, b, fr, ov, pts, np.linalg.inv(T_frag_from_img))
+            key = (min(_richness(frames[fr], layout), MIN_RICHNESS), rot)
+            if best is None or key > best[0]:
+                best = (key, b, fr, ov, pts, np.linalg.inv(T_frag_from_img))
     if best is None:
         raise DataError("no pair with overlap in the sample range; change the sample seed")
-    rot, b, fr, ov, pts, T_cam_from_cloud = best
+    (_, rot), b, fr, ov, pts, T_cam_from_cloud = best
     atomic_write_bytes(out / "image.png", _png(frames[fr].color[..., ::-1]))
     atomic_write_bytes(out / "depth.png", _png(frames[fr].depth_mm))
     atomic_write_bytes(out / "cloud.ply", ply_bytes(pts, "m23d synth-sample fragment, fragment frame, metres"))

@@ -18,9 +18,9 @@ Output::
 consecutive frame numbers (block b = frames b*F ... b*F+F-1; a trailing partial
 block is dropped). A block's frames are back-projected (pixels with
 0 < z <= max_depth), moved into the fragment frame and voxel-downsampled
-(voxel-centroid grid ``floor(p / voxel)``, the runtime's own
-``m23d_infer.preprocess.pyramid.voxel_downsample``, so re-voxelising the fragment at
-the same voxel leaves it unchanged). **The fragment frame is the camera frame of
+(the centroid of each voxel ``floor(p / voxel)``, accumulated frame by frame; the
+same result as the runtime's ``m23d_infer.preprocess.pyramid.voxel_downsample`` on all
+the points, so re-voxelising the fragment at the same voxel leaves it unchanged). **The fragment frame is the camera frame of
 the block's first frame with a valid pose** (x right, y down, z forward, m).
 
 **Images.** One per block: frame ``b*F + image_offset`` (default F // 2, the
@@ -67,7 +67,6 @@ from m23d_infer.dataset import (
 )
 from m23d_infer.errors import DataError, InputFileError
 from m23d_infer.metrics import backproject_pixels
-from m23d_infer.preprocess.pyramid import voxel_downsample
 from m23d_infer.progress import progress_bar
 
 _DEFAULTS = MatcherConfig()

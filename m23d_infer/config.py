@@ -52,6 +52,7 @@ class PointBackboneConfig:
     negative_slope: float = 0.2
     kernel_seed: int = 42  # seed of the kernel-point layout (the layout is stored in weights)
     neighbor_limit_cap: int = 64  # calibrated neighbour limits (80th percentile of counts) are capped here
+    interp_neighbors: int = 3  # decoder interpolates from this many nearest upsampling neighbours (0 = all)
 
     def voxel_sizes(self) -> tuple[float, ...]:
         """Voxel edge (m) per stage; stage 0 is the input voxelisation."""
@@ -105,7 +106,9 @@ class MatchingConfig:
     pnp_method: str = "usac_magsac"  # see m23d_infer.postprocess.pnp
     min_correspondences: int = 4  # fewer -> registration fails
     min_inliers: int = 12  # acceptance rule (see Registration.success)
-    min_inlier_ratio: float = 0.0  # acceptance rule
+    min_inlier_ratio: float = 0.0  # acceptance rule: inliers / correspondences
+    min_inlier_coverage: float = 0.0  # acceptance rule: fraction of coverage_grid cells holding an inlier
+    coverage_grid: int = 4  # inlier coverage counts the cells of a coverage_grid x coverage_grid image grid
 
 
 @dataclass(frozen=True)

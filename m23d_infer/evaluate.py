@@ -12,6 +12,12 @@ pixel coordinates, ``points`` (K, 3) in the cloud's frame, and optionally
 depth (the paper registers an RGB image to a cloud); ``use_depth=True`` passes the
 image's depth (used to mask image patches). The depth is always used by the
 metric (Inlier Ratio), never by a registrar that was not given it.
+
+Registration Recall uses the returned pose whatever ``success`` says (as
+published: RANSAC's pose is scored even when few inliers support it), except the
+Registrar's placeholder for "no pose found" -- ``success=False`` with exactly the
+identity -- which is a failure. (Fragments live in a camera frame near the image's
+camera, so an identity "estimate" would otherwise register some pairs.)
 """
 from __future__ import annotations
 
@@ -177,6 +183,8 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
                 success = None if success is None else bool(success)
                 reason = str(getattr(reg, "reason", "") or "")
                 timings = {str(k): float(v) for k, v in (getattr(reg, "timings", None) or {}).items()}
+                if success is False and T_est is not None and np.array_equal(T_est, np.eye(4)):
+                    T_est = None  # the Registrar's "no pose found" placeholder is not an estimate
             m = pair_metrics(pixels, points, T_est, pair.T_cam_from_cloud, pair.cloud, pair.depth, pair.K, metric_config)
             results.append(PairResult(
                 index=i, scene_name=pair.scene_name, image_file=pair.image_file, cloud_file=pair.cloud_file,
@@ -187,8 +195,7 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
             ))
             bar.update(1)
             if (i + 1) % 10 == 0 or i + 1 == len(entries):
-                done = [r for r in results]
-                bar.set_postfix_str(f"RR {100 * np.mean([r.registered for r in done]):.1f}%")
+                bar.set_postfix_str(f"RR {100 * np.mean([r.registered for r in results]):.1f}%")
     per_scene, mean = aggregate([r.scene_name for r in results], [r.metrics() for r in results])
     report = EvalReport(metadata=str(metadata_path), use_depth=use_depth, metric_config=metric_config, pairs=results,
                         per_scene=per_scene, mean=mean, seconds=time.perf_counter() - t0)

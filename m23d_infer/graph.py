@@ -88,6 +88,8 @@ class MatcherGraph:
         import onnxruntime as ort
 
         path = Path(path)
+        if path.is_dir():
+            raise InputFileError(f"model file {path} is a directory, expected an .onnx file")
         if not path.is_file():
             raise InputFileError(f"model file {path} does not exist")
         options = ort.SessionOptions()
@@ -120,7 +122,16 @@ class MatcherGraph:
 
     def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Run the graph. ``inputs``: name -> array per graph_io; returns name -> array for OUTPUT_NAMES."""
-        outputs = self.session.run(list(graph_io.OUTPUT_NAMES), dict(inputs))
+        try:
+            outputs = self.session.run(list(graph_io.OUTPUT_NAMES), dict(inputs))
+        except MemoryError:
+            raise
+        except Exception as exc:  # ORT's untyped Fail/InvalidArgument/RuntimeException
+            text = str(exc).strip().splitlines()
+            raise ModelFormatError(
+                f"{self.info.path}: ONNX Runtime could not run the graph on valid inputs "
+                f"({type(exc).__name__}: {(text[-1] if text else '')[:300]}); is it an m23d model of this version?"
+            ) from None
         return dict(zip(graph_io.OUTPUT_NAMES, outputs))
 
 

@@ -9,18 +9,51 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from m23d_infer.errors import InputShapeError, ModelFormatError
+from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
 from m23d_infer.postprocess.matching import coarse_match, fine_match
 from m23d_infer.postprocess.pnp import solve_pnp
-from m23d_infer.preprocess.image import prepare_image, validate_intrinsics
+from m23d_infer.preprocess.image import prepare_image
 from m23d_infer.preprocess.patches import image_node_valid, image_patches, partition_points
 from m23d_infer.preprocess.pyramid import build_point_pyramid, voxel_downsample
-from m23d_infer.preprocess.validate import validate_cloud
+from m23d_infer.preprocess.validate import (
+    check_cloud_extent,
+    check_point_spacing,
+    validate_cloud,
+    validate_distortion,
+)
 from m23d_infer.result import Registration
 
 #: Default cap on stage-0 points after voxelisation (bounded memory and time).
+#: Everything after voxelisation (pyramid, graph, matching) is bounded by it; the input
+#: cloud itself costs about 100 bytes a point while it is validated and voxelised
+#: (2 million points: about 0.3 GB transient), see ``bench/bench_memory.py``.
 DEFAULT_MAX_POINTS = 30000
+#: Smallest accepted ``max_points``.
+MIN_MAX_POINTS = 16
+#: Clouds with coordinates farther than this (m) from the origin are re-centred (in float64) before the
+#: float32 network inputs, and the pose is moved back: geo-referenced clouds keep millimetre precision.
+RECENTRE_ABOVE = 1000.0
+
+
+def inlier_coverage(pixels: np.ndarray, inliers: np.ndarray, image_hw: tuple[int, int], grid: int) -> float:
+    """Fraction of the cells of a ``grid`` x ``grid`` partition of an (H, W) image holding an inlier pixel.
+
+    Args:
+        pixels: (K, 2) (u, v) pixel coordinates in the image of size ``image_hw``.
+        inliers: (K,) bool.
+        image_hw: (H, W) of the image the pixels are in.
+        grid: cells per side (``MatchingConfig.coverage_grid``).
+    """
+    grid = max(int(grid), 1)
+    px = np.asarray(pixels, np.float64).reshape(-1, 2)[np.asarray(inliers, bool).reshape(-1)]
+    px = px[np.isfinite(px).all(axis=1)]
+    if len(px) == 0:
+        return 0.0
+    h, w = float(image_hw[0]), float(image_hw[1])
+    col = np.clip(np.floor((px[:, 0] + 0.5) / w * grid), 0, grid - 1).astype(np.int64)
+    row = np.clip(np.floor((px[:, 1] + 0.5) / h * grid), 0, grid - 1).astype(np.int64)
+    return float(len(np.unique(row * grid + col))) / (grid * grid)
 
 
 class _Timer:
@@ -43,11 +76,18 @@ class Registrar:
         model: path of an m23d ONNX file; None uses the bundled default model.
         providers: ONNX Runtime execution providers; None picks TensorRT/CUDA when present, else CPU.
         num_threads: intra-op threads of the graph (None: ONNX Runtime's default, all cores).
-        seed: RANSAC seed; the same inputs and seed give the same pose.
-        max_points: cap on the voxelised cloud (points beyond it are dropped by a seeded
-            random subsample), keeping time and memory bounded.
+        seed: non-negative integer seeding everything random in a registration: the RANSAC of the
+            PnP (OpenCV USAC ``randomGeneratorState``, per call, no global state) and the
+            ``max_points`` subsample. The same inputs and seed give the same pose, bit for bit,
+            from any Registrar over the same model file, from any thread.
+        max_points: cap on the cloud after voxelisation at the model's voxel size (default
+            ``DEFAULT_MAX_POINTS`` = 30000; at least 16); beyond it a seeded random subsample is
+            kept. Everything after voxelisation (neighbour pyramid, graph, matching, PnP) is
+            bounded by it, so memory and time per call stay bounded for any input size; the
+            input cloud itself is only validated and voxelised (about 100 bytes a point, transient).
 
-    One Registrar may be shared by several threads.
+    One Registrar may be shared by several threads: ``register`` keeps no per-call state on the
+    object and ONNX Runtime sessions may run concurrently.
     """
 
     def __init__(
@@ -64,8 +104,12 @@ class Registrar:
                     f"no bundled model at {DEFAULT_MODEL_PATH}; pass model=PATH to an ONNX file from `m23d export`"
                 )
             model = DEFAULT_MODEL_PATH
-        if max_points < 16:
-            raise InputShapeError(f"max_points must be >= 16, got {max_points}")
+        if not _is_int(max_points) or max_points < MIN_MAX_POINTS:
+            raise InputShapeError(f"max_points must be an integer >= {MIN_MAX_POINTS}, got {max_points!r}")
+        if not _is_int(seed) or seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+        if num_threads is not None and not _is_int(num_threads):
+            raise ConfigError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
         self.model_path = Path(model)
         self.graph = MatcherGraph(self.model_path, providers=providers, num_threads=num_threads)
         self.info = self.graph.info
@@ -87,37 +131,44 @@ class Registrar:
 
         Args:
             image: (H, W, 3) uint8 RGB; grey (H, W), RGBA and 16-bit are accepted too. Resized to
-                the model's size (K scaled to match); the aspect ratio must match the model's.
-            cloud: (N, 3) float points in the cloud frame, metres (extra columns are ignored).
+                the model's size (K scaled to match); the aspect ratio must match the model's, and
+                the image may be at most ``MAX_UPSCALE`` (4) times smaller than the model's input
+                per axis (e.g. >= 40x40 px for a 160x160 model; smaller is refused, not blown up).
+            cloud: (N, 3) float points in the cloud frame, metres (extra columns are ignored). Up to
+                10 % NaN/Inf rows are dropped with a warning; a cloud spanning more than 100 m or far
+                sparser than the model's voxel size (millimetres?) is refused.
             K: (3, 3) intrinsics of ``image`` in pixels.
             depth: optional (H, W) depth of the image in metres (0 = no depth); only marks which
                 image patches can match.
-            dist: optional OpenCV distortion coefficients of ``image`` (used by PnP).
+            dist: optional OpenCV distortion coefficients of ``image`` (4, 5, 8, 12 or 14; used by PnP).
 
         Returns:
             Registration with ``T_cam_from_cloud`` (x_cam = R p + t) and ``success``/``reason``.
+            Inputs that are valid but cannot be registered (no overlap, too few matches, points
+            behind the camera, ...) give ``success=False`` with a reason, never an exception.
+
+        Raises:
+            InputShapeError (IntrinsicsError, ImageAspectError): invalid image, cloud, K, depth or
+                distortion, with a message saying what to fix.
+            ModelFormatError: the graph failed to run on valid inputs (not an m23d model after all).
         """
         cfg = self.config
         timer = _Timer()
         total_start = time.perf_counter()
         with timer("image"):
-            image = np.asarray(image)
-            if image.ndim < 2:
-                raise InputShapeError(f"image must be (H, W) or (H, W, C), got shape {image.shape}")
-            K = validate_intrinsics(K, image.shape[:2])
             prepared = prepare_image(image, K, cfg.image_size())
-            depth_model = self._resize_depth(depth, image.shape[:2])
+            depth_model = self._resize_depth(depth, prepared.original_hw)
+            dist = validate_distortion(dist)
         with timer("voxel"):
-            points = validate_cloud(cloud)
-            points0 = voxel_downsample(points, cfg.points.voxel_size)
-            if len(points0) > self.max_points:
-                keep = np.random.default_rng(self.seed).choice(len(points0), self.max_points, replace=False)
-                points0 = points0[np.sort(keep)]
+            points0, centre = self._prepare_cloud(cloud)
         with timer("pyramid"):
             pyramid = build_point_pyramid(points0, cfg.points, self.info.neighbor_limits)
         with timer("partition"):
             point_patches = partition_points(pyramid.points[0], pyramid.points[-1], cfg.patches)
             img_valid = image_node_valid(depth_model, self.image_patches, cfg.patches)
+        reason = self._no_patches(point_patches.node_valid, img_valid, len(points0))
+        if reason:
+            return self._failure(reason, timer, total_start)
         with timer("graph"):
             inputs = {"image": prepared.tensor, **pyramid.graph_inputs()}
             out = self.graph.run(inputs)
@@ -129,44 +180,118 @@ class Registrar:
         with timer("pnp"):
             pnp = solve_pnp(fine.pixels, matched_points, prepared.K, dist, cfg.matching, self.seed)
 
-        t = timer.timings
-        t["preprocess"] = t["image"] + t["voxel"] + t["pyramid"] + t["partition"]
-        t["postprocess"] = t["coarse"] + t["fine"] + t["pnp"]
-        t["total"] = time.perf_counter() - total_start
-
         sx, sy = prepared.scale
         pixels = np.empty_like(fine.pixels, dtype=np.float64)
         pixels[:, 0] = (fine.pixels[:, 0] + 0.5) / sx - 0.5
         pixels[:, 1] = (fine.pixels[:, 1] + 0.5) / sy - 0.5
         inliers = np.asarray(pnp.inliers, dtype=bool)
-        success, reason = self._accept(pnp.success, pnp.reason, inliers)
+        need = max(int(cfg.matching.min_correspondences), 4)
+        pnp_reason = pnp.reason
+        if len(fine) < need:
+            pnp_reason = (
+                f"only {len(fine)} pixel-point matches passed fine matching (at least {need} are needed): the image "
+                "and the cloud do not seem to show the same scene"
+            )
+        coverage = inlier_coverage(fine.pixels, inliers, cfg.image_size(), cfg.matching.coverage_grid)
+        success, reason = self._accept(pnp.success, pnp_reason, inliers, coverage)
         T = pnp.T_cam_from_cloud if pnp.success else np.eye(4)
+        if not np.isfinite(T).all():  # solve_pnp guards this; never report a non-finite pose
+            T, success, reason = np.eye(4), False, "the pose is not finite"
+        points_out = matched_points
+        if centre is not None:  # x_cam = R (p - c) + t = R p + (t - R c)
+            if pnp.success:
+                T = T.copy()
+                T[:3, 3] = T[:3, 3] - T[:3, :3] @ centre
+            points_out = matched_points.astype(np.float64) + centre
+        t = self._timings(timer, total_start)
         return Registration(
             T_cam_from_cloud=T,
             pixels=pixels,
-            points=matched_points.astype(np.float32),
+            points=np.asarray(points_out, dtype=np.float32),
             scores=np.asarray(fine.scores, dtype=np.float32),
             inliers=inliers,
             success=success,
             reason="" if success else (reason or "pose rejected"),
-            confidence=self._confidence(inliers),
+            confidence=self._confidence(inliers) if success else 0.0,
+            inlier_coverage=coverage,
             timings=t,
         )
 
     # ---- helpers ----
+    def _prepare_cloud(self, cloud) -> tuple[np.ndarray, np.ndarray | None]:
+        """Validate, (re-centre,) voxelise and cap the cloud -> (stage-0 points f32, centre or None)."""
+        cfg = self.config
+        pts = validate_cloud(cloud, dtype=np.float64)
+        check_cloud_extent(pts)
+        centre = None
+        if float(np.abs(pts).max()) > RECENTRE_ABOVE:
+            centre = np.round(pts.mean(axis=0))
+            pts = pts - centre
+        points0 = voxel_downsample(pts, cfg.points.voxel_size)
+        del pts
+        if len(points0) > self.max_points:
+            keep = np.random.default_rng(self.seed).choice(len(points0), self.max_points, replace=False)
+            points0 = points0[np.sort(keep)]
+        need = cfg.patches.min_points_per_node + 1
+        if len(points0) < need:
+            raise InputShapeError(
+                f"after voxelisation at {cfg.points.voxel_size:g} m the point cloud has {len(points0)} points; a point "
+                f"patch needs at least {need}: pass a larger or denser cloud in metres (if it is in kilometres, "
+                "multiply by 1000)"
+            )
+        check_point_spacing(points0, cfg.points.voxel_size, max(cfg.points.radii()))
+        return points0, centre
+
+    def _no_patches(self, point_valid: np.ndarray, img_valid: np.ndarray | None, n_points: int) -> str:
+        p = self.config.patches
+        if not np.any(point_valid):
+            return (
+                f"no point patch has more than {p.min_points_per_node} points: the cloud ({n_points} points after "
+                "voxelisation) is too small or too sparse for the model"
+            )
+        if img_valid is not None and not np.any(img_valid):
+            return f"the depth map has no valid depth (0 < z <= {p.max_depth:g} m) in any image patch"
+        return ""
+
+    def _failure(self, reason: str, timer: _Timer, total_start: float) -> Registration:
+        return Registration(
+            T_cam_from_cloud=np.eye(4),
+            pixels=np.zeros((0, 2)),
+            points=np.zeros((0, 3), np.float32),
+            scores=np.zeros(0, np.float32),
+            inliers=np.zeros(0, bool),
+            success=False,
+            reason=reason,
+            timings=self._timings(timer, total_start),
+        )
+
+    @staticmethod
+    def _timings(timer: _Timer, total_start: float) -> dict[str, float]:
+        t = timer.timings
+        for name in ("image", "voxel", "pyramid", "partition", "graph", "coarse", "fine", "pnp"):
+            t.setdefault(name, 0.0)
+        t["preprocess"] = t["image"] + t["voxel"] + t["pyramid"] + t["partition"]
+        t["postprocess"] = t["coarse"] + t["fine"] + t["pnp"]
+        t["total"] = time.perf_counter() - total_start
+        return t
+
     def _resize_depth(self, depth: np.ndarray | None, image_hw: tuple[int, int]) -> np.ndarray | None:
         if depth is None:
             return None
         import cv2
 
-        depth = np.asarray(depth, dtype=np.float32)
+        try:
+            depth = np.asarray(depth, dtype=np.float32)
+        except (TypeError, ValueError) as exc:
+            raise InputShapeError(f"depth must be a numeric (H, W) array in metres: {exc}") from None
         if depth.shape != tuple(image_hw):
             raise InputShapeError(f"depth has shape {depth.shape} but the image is {tuple(image_hw)}; pass the image's own depth")
         h, w = self.config.image_size()
         depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
         return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
 
-    def _accept(self, pnp_success: bool, reason: str, inliers: np.ndarray) -> tuple[bool, str]:
+    def _accept(self, pnp_success: bool, reason: str, inliers: np.ndarray, coverage: float | None = None) -> tuple[bool, str]:
+        """The acceptance rule (MatchingConfig: min_inliers, min_inlier_ratio, min_inlier_coverage)."""
         m = self.config.matching
         if not pnp_success:
             return False, reason
@@ -176,8 +301,17 @@ class Registrar:
         ratio = n / max(len(inliers), 1)
         if ratio < m.min_inlier_ratio:
             return False, f"inlier ratio {ratio:.3f} below {m.min_inlier_ratio}"
+        if coverage is not None and coverage < m.min_inlier_coverage:
+            return False, (
+                f"inliers cover {coverage:.3f} of the image's {m.coverage_grid}x{m.coverage_grid} cells, "
+                f"below {m.min_inlier_coverage}"
+            )
         return True, ""
 
     def _confidence(self, inliers: np.ndarray) -> float:
         n = float(np.count_nonzero(inliers))
         return n / (n + float(self.config.matching.min_inliers))
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)

@@ -22,6 +22,8 @@ class Registration:
         success: True only when a pose passed the acceptance rule; see ``reason`` otherwise.
         reason: why registration failed ("" on success).
         confidence: in [0, 1], from the inlier support (higher = more trustworthy).
+        inlier_coverage: in [0, 1], the fraction of the cells of a ``coverage_grid`` x ``coverage_grid``
+            grid over the image that hold at least one inlier (MatchingConfig).
         timings: seconds per stage: ``preprocess``, ``graph``, ``postprocess``, ``pnp``,
             ``total`` and finer entries (``image``, ``voxel``, ``pyramid``, ``partition``,
             ``coarse``, ``fine``).
@@ -35,6 +37,7 @@ class Registration:
     success: bool
     reason: str = ""
     confidence: float = 0.0
+    inlier_coverage: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -62,5 +65,6 @@ class Registration:
             "num_correspondences": self.num_correspondences,
             "num_inliers": self.num_inliers,
             "confidence": float(self.confidence),
+            "inlier_coverage": float(self.inlier_coverage),
             "timings": {k: float(v) for k, v in self.timings.items()},
         }

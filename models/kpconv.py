@@ -28,6 +28,11 @@ def pad_shadow_features(feats: torch.Tensor) -> torch.Tensor:
     return torch.cat([feats, torch.zeros_like(feats[:1])], dim=0)
 
 
+def gather_rows(table: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
+    """table (N, C), indices (M, K) -> (M, K, C) = table[indices] (one flat index_select: ONNX Gather)."""
+    return torch.index_select(table, 0, indices.reshape(-1)).reshape(indices.shape[0], indices.shape[1], -1)
+
+
 def real_neighbor_mask(neighbor_indices: torch.Tensor, num_support: torch.Tensor | int) -> torch.Tensor:
     """(M, K) indices -> (M, K) bool, True where the index is a real support point (< N)."""
     return neighbor_indices < num_support
@@ -130,11 +135,20 @@ class KPConv(nn.Module):
         Returns:
             (M, C_out) features at the queries.
         """
-        neighbors = pad_shadow_points(s_points)[neighbor_indices] - q_points.unsqueeze(1)  # (M, K, 3)
-        diff = neighbors.unsqueeze(2) - self.kernel_points  # (M, K, P, 3)
-        dist = torch.sqrt(torch.sum(diff * diff, dim=-1))  # (M, K, P)
-        influence = torch.clamp(1.0 - dist / self.sigma, min=0.0).transpose(1, 2)  # (M, P, K)
-        feats = pad_shadow_features(s_feats)[neighbor_indices]  # (M, K, C_in)
+        neighbors = gather_rows(pad_shadow_points(s_points), neighbor_indices) - q_points.unsqueeze(1)  # (M, K, 3)
+        # |n - x|^2 = |n|^2 - 2 n.x + |x|^2 as one (M*K, 5) x (5, P) product of augmented
+        # coordinates instead of an (M, K, P, 3) difference tensor (that broadcast Sub took a
+        # third of ORT's time). Float32 cancellation: a neighbour within ~1e-3 r of a kernel
+        # point gets an influence off by < 5e-4 (sqrt amplifies rounding near d = 0); the
+        # centre kernel point on the query itself is exact; the shadow stays far beyond sigma.
+        kp = self.kernel_points
+        ones = torch.ones_like(neighbors[..., :1])
+        n_aug = torch.cat([neighbors, (neighbors * neighbors).sum(-1, keepdim=True), ones], -1)  # (M, K, 5)
+        k_aug = torch.cat([-2.0 * kp, torch.ones_like(kp[:, :1]), (kp * kp).sum(-1, keepdim=True)], -1)  # (P, 5)
+        sq = torch.matmul(k_aug, n_aug.transpose(1, 2))  # (M, P, K)
+        # influence = max(0, 1 - d / sigma), in place: d depends on inputs and buffers only (no gradient)
+        influence = sq.clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
+        feats = gather_rows(pad_shadow_features(s_feats), neighbor_indices)  # (M, K, C_in)
         weighted = torch.matmul(influence, feats)  # (M, P, C_in)
         out = torch.matmul(weighted.reshape(weighted.shape[0], -1), self.weight.reshape(-1, self.out_dim))  # (M, C_out)
         count = real_neighbor_mask(neighbor_indices, s_points.shape[0]).sum(dim=1, keepdim=True)

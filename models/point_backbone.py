@@ -9,7 +9,8 @@ Encoder (widths w_i = ``stage_dims[i]``, radius r_i, sigma s_i per stage):
     stage i:   Residual(w_{i-1} -> w_{i-1}, strided, r_{i-1}: subsampling[i-1], max-pool shortcut)
                + Residual(w_{i-1} -> w_i, r_i) + Residual(w_i -> w_i, r_i)
 Decoder, i = S-2 .. 0:
-    x = Unary(cat(interp(x, upsampling[i]), enc_i) -> decoder_dims[S-2-i]); finally Linear -> fine_dim.
+    x = Unary(cat(interp(x, upsampling[i]), enc_i) -> decoder_dims[S-2-i]); finally Linear -> fine_dim,
+    interp = inverse-squared-distance weights over the ``interp_neighbors`` nearest upsampling neighbours.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from torch import nn
 
 from m23d_infer.config import PointBackboneConfig
 
-from .kpconv import KPConv, pad_shadow_features, pad_shadow_points, real_neighbor_mask
+from .kpconv import KPConv, gather_rows, pad_shadow_features, pad_shadow_points, real_neighbor_mask
 from .layers import PointGroupNorm, UnaryBlock
 
 #: Squared distances (m^2) are clamped to at least this before inverting them.
@@ -31,11 +32,15 @@ def max_pool(feats: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tenso
 
     The shadow row is 0, as in KPConv's reference (padding never beats 0).
     """
-    return pad_shadow_features(feats)[neighbor_indices].max(dim=1).values
+    return gather_rows(pad_shadow_features(feats), neighbor_indices).amax(dim=1)
 
 
 def interpolate(
-    feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor
+    feats: torch.Tensor,
+    q_points: torch.Tensor,
+    s_points: torch.Tensor,
+    neighbor_indices: torch.Tensor,
+    k: int = 0,
 ) -> torch.Tensor:
     """Inverse-squared-distance interpolation from a coarse stage to a finer one.
 
@@ -43,16 +48,20 @@ def interpolate(
         feats: (N, C) features of the support (coarser stage).
         q_points: (M, 3) query points (finer stage), m.
         s_points: (N, 3) support points, m.
-        neighbor_indices: (M, K) indices into the support, padded with N.
+        neighbor_indices: (M, K) indices into the support, nearest first, padded with N.
+        k: use only the first k neighbours (the k nearest); 0 = all K.
     Returns:
         (M, C): sum_j w_j f_j / sum_j w_j with w_j = 1 / max(|q - p_j|^2, eps), padding weight 0.
     """
-    neighbors = pad_shadow_points(s_points)[neighbor_indices]  # (M, K, 3)
+    if k > 0:
+        neighbor_indices = neighbor_indices[:, :k]
+    neighbors = gather_rows(pad_shadow_points(s_points), neighbor_indices)  # (M, K, 3)
     d2 = torch.sum((neighbors - q_points.unsqueeze(1)) ** 2, dim=-1)  # (M, K)
     real = real_neighbor_mask(neighbor_indices, s_points.shape[0])
     weights = torch.where(real, 1.0 / torch.clamp(d2, min=_INTERP_EPS), torch.zeros_like(d2))
     weights = weights / torch.clamp(weights.sum(dim=1, keepdim=True), min=_INTERP_EPS)
-    return torch.sum(pad_shadow_features(feats)[neighbor_indices] * weights.unsqueeze(-1), dim=1)
+    gathered = gather_rows(pad_shadow_features(feats), neighbor_indices)  # (M, K, C)
+    return torch.matmul(weights.unsqueeze(1), gathered).squeeze(1)
 
 
 class KPConvBlock(nn.Module):
@@ -170,6 +179,6 @@ class PointBackbone(nn.Module):
         coarse = x
         for j, unary in enumerate(self.dec):
             i = self.cfg.num_stages - 2 - j
-            up = interpolate(x, p[i], p[i + 1], upsampling[i])
+            up = interpolate(x, p[i], p[i + 1], upsampling[i], self.cfg.interp_neighbors)
             x = unary(torch.cat([up, skips[i]], dim=1))
         return coarse, self.fine_out(x)

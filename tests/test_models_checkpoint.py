@@ -1,5 +1,5 @@
 """Checkpoint round trip and the errors of load_checkpoint."""
-import pickle
+from fractions import Fraction
 
 import pytest
 import torch
@@ -106,12 +106,12 @@ def test_bad_neighbor_limits(tmp_path, saved):
 
 def test_untrusted_objects_need_opt_in(tmp_path, saved):
     d = _good(saved)
-    d["train_state"] = {"thing": pickle}  # a module: not loadable in weights_only mode
+    d["train_state"] = {"thing": Fraction(1, 3)}  # not a tensor/plain value: refused in weights_only mode
     p = tmp_path / "o.pt"
     torch.save(d, p)
     with pytest.raises(ModelFormatError, match="weights_only=False"):
         load_checkpoint(p)
-    assert load_checkpoint(p, weights_only=False).train_state["thing"] is pickle
+    assert load_checkpoint(p, weights_only=False).train_state["thing"] == Fraction(1, 3)
 
 
 def test_format_constant():

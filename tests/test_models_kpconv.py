@@ -27,12 +27,16 @@ def test_single_neighbour_at_a_kernel_point():
     s = q + kp[j : j + 1]  # the one real support point sits on kernel point j
     feats = torch.tensor([[2.0]])
     idx = torch.tensor([[0, 1, 1, 1]])  # one real neighbour, three padding entries (index N = 1)
-    out = conv(feats, q, s, idx)[0]
+    out = conv(feats, q, s, idx)[0].detach()
     expected = 2.0 * torch.clamp(1 - (kp - kp[j]).norm(dim=1) / conv.sigma, min=0)
-    torch.testing.assert_close(out, expected)
-    assert out[j] == pytest.approx(2.0)
+    # distances come from |n|^2 - 2n.x + |x|^2: at d = 0 float32 cancellation leaves ~3e-4 r,
+    # an influence error below 5e-4 (see KPConv.forward); elsewhere the result is exact
+    torch.testing.assert_close(out, expected, atol=1e-3, rtol=0)
+    assert out[j] == pytest.approx(2.0, abs=1e-3)
+    others = torch.arange(len(kp)) != j
+    torch.testing.assert_close(out[others], expected[others], atol=1e-5, rtol=1e-5)
     # padding is ignored: the same result without padding columns
-    torch.testing.assert_close(conv(feats, q, s, idx[:, :1])[0], out)
+    torch.testing.assert_close(conv(feats, q, s, idx[:, :1])[0], out, atol=1e-3, rtol=0)
 
 
 def test_normalised_by_real_neighbour_count():

@@ -8,7 +8,7 @@ import pytest
 from m23d.data.synth import SynthConfig, synthesize
 from m23d.data.synth.layout import generate_layout
 from m23d.data.synth.sensor import ColourSensorConfig, DepthSensorConfig, simulate_colour, simulate_depth
-from m23d.data.synth.textures import PROCEDURAL, Material, TextureAtlas
+from m23d.data.synth.textures import PROCEDURAL, Material, TextureAtlas, periodic_noise
 from m23d.data.synth.trajectory import TrajectoryConfig, handheld_trajectory
 from m23d_infer.errors import DataError
 
@@ -133,9 +133,13 @@ def test_procedural_textures_tile_seamlessly():
     for name, fn in PROCEDURAL.items():
         t = fn(rng)
         assert t.shape == (256, 256, 3) and t.dtype == np.float32 and 0 <= t.min() and t.max() <= 1
-        inner = np.abs(np.diff(t, axis=1)).mean()
-        wrap = np.abs(t[:, 0] - t[:, -1]).mean()
-        assert wrap < 3 * inner + 0.02, name
+        for tt in (t, t.transpose(1, 0, 2)):  # the wrap-around seam is no worse than the worst inner edge
+            inner = np.abs(np.diff(tt, axis=1)).mean(axis=(0, 2)).max()
+            wrap = np.abs(tt[:, 0] - tt[:, -1]).mean()
+            assert wrap <= inner + 0.01, name
+    n = periodic_noise(rng)
+    assert abs(n.mean()) < 1e-5 and abs(n.std() - 1) < 1e-4
+    assert np.abs(n[:, 0] - n[:, -1]).mean() < 2 * np.abs(np.diff(n, axis=1)).mean()
 
 
 def test_atlas_lookup_scale_and_mips():

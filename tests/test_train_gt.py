@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from m23d_infer.config import PatchConfig
 from m23d_infer.preprocess.patches import image_patches, partition_points

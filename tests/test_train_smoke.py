@@ -35,57 +35,79 @@ def _tensors_equal(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def _onnx_matches_matcher(onnx_path, matcher) -> None:
-    """The exported initializers are exactly the matcher's parameters and persistent buffers (kernel points
-    included), nothing else: their element counts agree once identical tensors (which the exporter
-    deduplicates) are counted once, and every matcher tensor is found among them."""
+def _onnx_initializers(onnx_path, matcher) -> tuple[int, int, list]:
+    """(total elements, elements of the initializers that are matcher parameters, the other initializers).
+
+    Matching is by sorted content, so reshaped/transposed copies of a weight count as that weight.
+    Every matcher parameter must be found. The "other" initializers are constants the exporter
+    folded from buffers (e.g. the kernel points) and from the graph; they cannot change with training.
+    """
     import onnx
     from onnx import numpy_helper
 
     model = onnx.load(str(onnx_path))
-    key = lambda a: (str(a.dtype), np.sort(np.asarray(a).ravel()).tobytes())  # noqa: E731 (reshape/transpose-proof)
-    init_keys = {key(numpy_helper.to_array(i)) for i in model.graph.initializer}
-    total = sum(int(np.prod(i.dims)) for i in model.graph.initializer)
-    seen, expected = set(), 0
-    for name, t in matcher.state_dict().items():
-        a = t.detach().cpu().numpy()
-        assert key(a) in init_keys, f"{name} is not in the exported graph"
-        exact = (str(a.dtype), a.shape, a.tobytes())  # the exporter keeps one copy of identical tensors
-        if exact not in seen:
-            seen.add(exact)
-            expected += t.numel()
-    assert total == expected
-    assert any("kernel_points" in n for n, _ in matcher.named_buffers())
-    assert not any(("mae" in i.name or "policy" in i.name or "aux" in i.name) for i in model.graph.initializer)
+    key = lambda a: (str(a.dtype), np.sort(np.asarray(a).ravel()).tobytes())  # noqa: E731
+    params = {key(p.detach().cpu().numpy()) for p in matcher.parameters()}
+    total, in_params, others = 0, 0, []
+    found = set()
+    for init in model.graph.initializer:
+        k = key(numpy_helper.to_array(init))
+        total += int(np.prod(init.dims))
+        if k in params:
+            in_params += int(np.prod(init.dims))
+            found.add(k)
+        else:
+            others.append(k)
+    missing = [n for n, p in matcher.named_parameters() if key(p.detach().cpu().numpy()) not in found]
+    assert not missing, f"parameters missing from the exported graph: {missing[:5]}"
+    return total, in_params, sorted(others)
 
 
-@pytest.mark.parametrize("strategy", MASK_STRATEGIES)
-def test_every_strategy_trains_saves_and_exports_without_aux(toy, tmp_path, strategy):
+def test_every_strategy_trains_saves_and_exports_without_aux(toy, tmp_path):
     from m23d.export import export_checkpoint
-    from m23d.models import load_checkpoint
+    from m23d.models import build_matcher, load_checkpoint
 
-    out = tmp_path / "run"
-    res = train(toy, out, config="tiny", train_cfg=TrainConfig(epochs=1, mask_strategy=strategy, **FAST))
-    assert res.step == 2 and res.epoch == 1 and (out / "last.pt").is_file()
-    rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [1, 2]
-    for term in ("loss", "L_d", "L_coarse", "L_fine", "L_pmae", "L_imae", "L_t"):
-        assert all(math.isfinite(r[term]) for r in rows)
-    if strategy == "none":
-        assert all(r["L_pmae"] == 0 and r["L_imae"] == 0 for r in rows)
-    else:
-        assert all(r["L_pmae"] > 0 and r["L_imae"] > 0 for r in rows)
-    val = json.loads((out / "val_log.jsonl").read_text().splitlines()[-1])
-    assert {"IR", "FMR", "RR"} <= set(val) and val["epoch"] == 1
+    cfg = get_config("tiny")
+    fresh = build_matcher(cfg)
+    exported = {}
+    for strategy in MASK_STRATEGIES:
+        out = tmp_path / strategy
+        res = train(toy, out, config="tiny", train_cfg=TrainConfig(epochs=1, mask_strategy=strategy, **FAST))
+        assert res.step == 2 and res.epoch == 1 and (out / "last.pt").is_file()
+        rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+        assert [r["step"] for r in rows] == [1, 2]
+        for term in ("loss", "L_d", "L_coarse", "L_fine", "L_pmae", "L_imae", "L_t"):
+            assert all(math.isfinite(r[term]) for r in rows)
+        if strategy == "none":
+            assert all(r["L_pmae"] == 0 and r["L_imae"] == 0 for r in rows)
+        else:
+            assert all(r["L_pmae"] > 0 and r["L_imae"] > 0 for r in rows)
+        val = json.loads((out / "val_log.jsonl").read_text().splitlines()[-1])
+        assert {"IR", "FMR", "RR"} <= set(val) and val["epoch"] == 1
 
-    ckpt = load_checkpoint(out / "last.pt")
-    aux = ckpt.train_state["aux_model"]
-    assert (len(aux) == 0) == (strategy == "none")
-    assert ("policy.image.mlp.0.weight" in aux) == (strategy in ("rl", "srlm"))
-    assert not any(k.startswith(("aux", "point_mae", "image_mae", "policy")) for k in ckpt.matcher.state_dict())
-    onnx_path = tmp_path / "m.onnx"
-    export_checkpoint(out / "last.pt", onnx_path, verify=False)
-    _onnx_matches_matcher(onnx_path, ckpt.matcher)
+        ckpt = load_checkpoint(out / "last.pt")
+        aux = ckpt.train_state["aux_model"]
+        assert (len(aux) == 0) == (strategy == "none")
+        assert ("policy.image.mlp.0.weight" in aux) == (strategy in ("rl", "srlm"))
+        state = ckpt.matcher.state_dict()
+        assert state.keys() == fresh.state_dict().keys()  # the inference network only
+        for name, buf in fresh.named_buffers():  # kernel points travel with the weights, untouched
+            if name in state:
+                assert torch.equal(state[name], buf), name
+        onnx_path = tmp_path / f"{strategy}.onnx"
+        export_checkpoint(out / "last.pt", onnx_path, verify=False)
+        total, in_params, others = _onnx_initializers(onnx_path, ckpt.matcher)
+        # every weight exactly once (the exporter keeps one copy of identical tensors), nothing else
+        unique = {(str(p.dtype), tuple(p.shape), p.detach().numpy().tobytes()): p.numel() for p in ckpt.matcher.parameters()}
+        assert in_params == sum(unique.values())
+        aux_keys = {np.sort(v.numpy().ravel()).tobytes() for v in aux.values() if v.numel() > 1 and v.unique().numel() > 1}
+        assert not aux_keys & {k[1] for k in others}
+        exported[strategy] = (total - in_params, others)
+    # whatever strategy trained it, the graph holds the same non-weight constants (folded from the
+    # buffers: kernel points, ...), a few hundred elements at most
+    reference = exported["none"]
+    assert all(v == reference for v in exported.values())
+    assert 0 < reference[0] <= 2 * sum(b.numel() for b in fresh.buffers()) + 64
 
 
 def test_resume_equals_an_uninterrupted_run(toy, tmp_path):

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from m23d_infer.errors import ConfigError
+from m23d_infer.registrar import DEFAULT_MAX_POINTS
 
 #: ``--mask-strategy`` values, the rows of the paper's Table V.
 #:   none        M1: no masking and no MAE at all (the 2D3D-MATR baseline)
@@ -42,7 +43,7 @@ class TrainConfig:
     seed: int = 0  # seeds weights, data order, augmentation, mask sampling
 
     # ---- data ----
-    points_cap: int | None = 30000  # random subsample of the raw cloud before voxelisation (None: keep all)
+    points_cap: int | None = DEFAULT_MAX_POINTS  # stage-0 points kept after voxelisation (random subset), as the runtime
     augment: bool = True  # rotation / translation / noise of the cloud (GT pose updated)
     aug_rotation_rad: float = 0.1 * math.pi / math.sqrt(3)  # max |angle| per axis, about the centroid
     aug_translation_std: float = 0.1 / math.sqrt(3)  # N(0, std) metres per axis

@@ -1,13 +1,14 @@
-"""Ground truth for the matching losses, from the image depth and the GT pose (CPU, vectorised torch).
+"""Ground truth for the matching losses, from the image depth and the GT pose (CPU, vectorised numpy/torch).
 
 Two products, both as in 2D3D-MATR:
 
-* **node overlaps** (coarse loss): for every (image patch, point patch) pair
-  whose enclosing spheres come within ``radius_3d`` of each other, the fraction
-  of the image patch's depth pixels whose nearest patch point (in 3-D) lies
-  closer than ``radius_3d`` *and* projects closer than ``radius_2d`` to the
-  pixel, and the same fraction seen from the point patch. Pairs with both
-  fractions > 0 are returned.
+* **node overlaps** (coarse loss): for every (image patch, point patch) pair,
+  the fraction of the image patch's depth pixels whose nearest patch point
+  (in 3-D) lies closer than ``radius_3d`` *and* projects closer than
+  ``radius_2d`` to the pixel, and the same fraction seen from the point
+  patch. Pairs with both fractions > 0 are returned. (2D3D-MATR first keeps
+  the pairs whose enclosing spheres meet; here a KD-tree ball query over
+  (pixel, point) pairs gives the same result without per-pair blocks.)
 * **pixel-point pairs** (fine loss): every stage-0 point that projects onto a
   pixel of the fine map (stride ``s``) whose back-projected depth point lies
   within ``radius_3d`` of it (and the pixel within ``radius_2d`` of the

@@ -28,7 +28,6 @@ What it does (issue 4, DESIGN.md §4):
 from __future__ import annotations
 
 import json
-import math
 import os
 import random
 import shutil
@@ -49,7 +48,7 @@ from m23d_infer.preprocess.pyramid import calibrate_neighbor_limits
 from m23d_infer.progress import progress_bar
 from m23d.models import build_matcher, load_checkpoint, save_checkpoint
 from m23d.train.config import TrainConfig
-from m23d.train.dataset import PairDataset, TrainSample, find_split
+from m23d.train.dataset import PairDataset, find_split
 from m23d.train.losses import coarse_matching_loss
 from m23d.train.wrapper import LOSS_TERMS, M23DTrainModel, StepContext, finite_terms
 

@@ -185,8 +185,9 @@ class M23DTrainModel(nn.Module):
 
 
 def finite_terms(terms: dict[str, torch.Tensor]) -> str | None:
-    """The name of the first non-finite loss term (components before the total), or None when all are finite."""
-    for name, value in sorted(terms.items(), key=lambda kv: kv[0] == "loss"):
+    """The name of the first non-finite loss term (single terms before their sums), or None when all are finite."""
+    aggregate = {"L_d": 1, "loss": 2}  # sums: report the term that caused them first
+    for name, value in sorted(terms.items(), key=lambda kv: aggregate.get(kv[0], 0)):
         if not math.isfinite(float(value.detach())):
             return name
     return None

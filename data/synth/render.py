@@ -72,24 +72,29 @@ class Renderer:
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles))
         self.atlas = TextureAtlas(layout.materials)
+        # per-triangle texture-coordinate table: uv = uv0 + a * e1 + b * e2 (barycentric a, b)
+        cuv = mesh.corner_uv.astype(np.float32)
+        self._uv_table = np.concatenate([cuv[:, 0], cuv[:, 1] - cuv[:, 0], cuv[:, 2] - cuv[:, 0]], axis=1)  # (T, 6)
         self._dirs_cache: dict = {}
 
-    def _dirs(self, K: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-        """Cached camera-frame ray directions (H*W, 3) float32 (z = 1) and their norms."""
+    def _dirs(self, K: np.ndarray, height: int, width: int) -> tuple:
+        """Cached camera-frame ray directions (H*W, 3) float32 (z = 1), their norms, and their x, y columns."""
         key = (K.tobytes(), height, width)
         if key not in self._dirs_cache:
             d = camera_ray_directions(K, height, width).reshape(-1, 3).astype(np.float32)
-            self._dirs_cache = {key: (d, np.linalg.norm(d, axis=1))}
+            cols = (np.ascontiguousarray(d[:, 0]), np.ascontiguousarray(d[:, 1]))
+            self._dirs_cache = {key: (d, np.linalg.norm(d, axis=1), cols)}
         return self._dirs_cache[key]
 
     def cast(self, T_world_from_cam: np.ndarray, K: np.ndarray, height: int, width: int) -> RayHits:
         """Ray-cast the scene from a camera (T_world_from_cam 4x4, K 3x3, image H x W)."""
-        d_cam, d_norm = self._dirs(K, height, width)
+        d_cam, d_norm, (du, dv) = self._dirs(K, height, width)
         R, t = T_world_from_cam[:3, :3].astype(np.float32), T_world_from_cam[:3, 3].astype(np.float32)
         rays = np.empty((len(d_cam), 6), np.float32)
         rays[:, :3] = t
-        # d_world = R @ d_cam with d_cam.z = 1, written out (a BLAS (N,3)@(3,3) is ~10x slower here)
-        rays[:, 3:] = d_cam[:, :1] * R[:, 0] + d_cam[:, 1:2] * R[:, 1] + R[:, 2]
+        # d_world = R @ d_cam with d_cam.z = 1, one column at a time (a BLAS (N,3)@(3,3) is ~10x slower here)
+        for k in range(3):
+            rays[:, 3 + k] = du * R[k, 0] + dv * R[k, 1] + R[k, 2]
         ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         z = ans["t_hit"].numpy()  # direction has camera z = 1 -> t_hit is the z-depth
         hit = np.isfinite(z)
@@ -116,8 +121,8 @@ class Renderer:
         tri = np.where(hit, tri_all, 0)
         ab = hits.bary.reshape(-1, 2)
         mesh = self.layout.mesh
-        cuv = mesh.corner_uv[tri]  # (N, 3, 2)
-        uv = cuv[:, 0] + (cuv[:, 1] - cuv[:, 0]) * ab[:, :1] + (cuv[:, 2] - cuv[:, 0]) * ab[:, 1:]
+        t6 = self._uv_table[tri]  # (N, 6)
+        uv = t6[:, 0:2] + t6[:, 2:4] * ab[:, :1] + t6[:, 4:6] * ab[:, 1:]
         z = np.where(hit, hits.z.reshape(-1), 1.0).astype(np.float32)
         cos = np.maximum(hits.cos_incidence.reshape(-1), 0.25)
         mpp = z / (np.float32(K[0, 0]) * cos)  # metres per pixel on the surface

@@ -76,13 +76,18 @@ def simulate_depth(z: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Gene
         disp = np.round(c / np.maximum(out, 1e-3))
         out = c / np.maximum(disp, 1.0)
     if cfg.holes:
-        ang = np.degrees(np.arccos(np.clip(cos_incidence, 0.0, 1.0)))
-        p_graze = np.clip((ang - cfg.grazing_start_deg) / (cfg.grazing_full_deg - cfg.grazing_start_deg), 0.0, 1.0)
-        hole = rng.random(z.shape) < p_graze
+        # one uniform draw per pixel: a hole where it falls below the largest hole probability
+        cos_start, cos_full = np.cos(np.radians(cfg.grazing_start_deg)), np.cos(np.radians(cfg.grazing_full_deg))
+        p = np.full(z.shape, cfg.speckle)
+        graze = cos_incidence < cos_start
+        if graze.any():
+            ang = np.degrees(np.arccos(np.clip(cos_incidence[graze], 0.0, 1.0)))
+            pg = np.clip((ang - cfg.grazing_start_deg) / (cfg.grazing_full_deg - cfg.grazing_start_deg), 0.0, 1.0)
+            p[graze] = np.maximum(p[graze], pg)
+        p[cos_incidence <= cos_full] = 1.0
         edge = _depth_edges(np.where(valid, z, 0.0), cfg)
-        hole |= edge & (rng.random(z.shape) < cfg.edge_drop)
-        hole |= rng.random(z.shape) < cfg.speckle
-        valid &= ~hole
+        p[edge] = np.maximum(p[edge], cfg.edge_drop)
+        valid &= ~(rng.random(z.shape) < p)
     mm = np.where(valid, np.round(out * 1000.0), 0.0)
     return np.clip(mm, 0, 65535).astype(np.uint16)
 

@@ -44,7 +44,7 @@ class Material:
 
 # --------------------------------------------------------------------------- helpers
 def _srgb_to_linear(img: np.ndarray) -> np.ndarray:
-    return np.clip(img, 0.0, 1.0) ** 2.2
+    return (np.clip(img, 0.0, 1.0) ** 2.2).astype(np.float32)
 
 
 def periodic_noise(rng: np.random.Generator, size: int = TEXTURE_SIZE, beta: float = 2.0, lowest: int = 1,
@@ -229,8 +229,10 @@ class TextureAtlas:
         self.num_materials = len(materials)
         self._flat = np.concatenate([lv.reshape(-1, 3) for lv in levels])
         sizes = np.array([lv.shape[1] for lv in levels], np.int64)
-        self._level_size = sizes
-        self._level_offset = np.concatenate([[0], np.cumsum(self.num_materials * sizes**2)[:-1]]).astype(np.int64)
+        if self.num_materials * (sizes**2).sum() >= 2**31:
+            raise ValueError("too many materials for one atlas")
+        self._level_size = sizes.astype(np.int32)
+        self._level_offset = np.concatenate([[0], np.cumsum(self.num_materials * sizes**2)[:-1]]).astype(np.int32)
         self.tile = np.array([m.tile for m in materials], np.float32)  # (M, 2) metres per repeat
         self._inv_tile = (1.0 / self.tile).astype(np.float32)
         self._log2_texels = np.log2(self.size / self.tile.min(axis=1)).astype(np.float32)
@@ -248,11 +250,10 @@ class TextureAtlas:
         """
         rep = uv * self._inv_tile[material]  # texture repeats
         lvl = np.log2(np.maximum(metres_per_pixel, 1e-9)).astype(np.float32) + self._log2_texels[material]
-        level = np.clip(np.floor(lvl), 0, len(self.levels) - 1).astype(np.int64)
+        level = np.clip(lvl, 0, len(self.levels) - 1).astype(np.int32)  # floor for lvl >= 0
         s = self._level_size[level]
-        fu = rep[:, 0] - np.floor(rep[:, 0])
-        fv = 1.0 - (rep[:, 1] - np.floor(rep[:, 1]))  # texture "up" = image row 0
-        x = np.minimum((fu * s).astype(np.int64), s - 1)
-        y = np.minimum((fv * s).astype(np.int64), s - 1)
-        idx = self._level_offset[level] + (material.astype(np.int64) * s + y) * s + x
+        frac = rep - np.floor(rep)
+        x = np.minimum((frac[:, 0] * s).astype(np.int32), s - 1)
+        y = np.minimum(((1.0 - frac[:, 1]) * s).astype(np.int32), s - 1)  # texture "up" = image row 0
+        idx = self._level_offset[level] + (material.astype(np.int32) * s + y) * s + x
         return self._flat[idx]

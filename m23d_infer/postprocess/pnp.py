@@ -13,12 +13,17 @@ Determinism: the same inputs and seed give the same pose.
   on every call, so it is deterministic too, but ``seed`` has no effect on it.
   Nothing here calls ``cv2.setRNGSeed`` (that would be process-global, not thread-safe).
 
+Cheirality: inliers must lie in front of the camera (z > 0). Correspondences of
+points *behind* the camera (or of a mirrored, left-handed cloud) are explained by
+the point-reflected cloud, not by any rigid pose; a weak pose is therefore checked
+against the reflected cloud and fails with a reason when that fits much better.
+
 Frames: ``R``, ``t`` map cloud points into the camera frame (x_cam = R p + t).
 Pixels: OpenCV convention, (u, v) integer = pixel centre, in the frame of K.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -42,6 +47,13 @@ _CLASSIC = {
 }
 #: Names accepted by ``MatchingConfig.pnp_method``.
 PNP_METHODS = tuple(_USAC) + tuple(_CLASSIC)
+#: The mirror check runs when fewer than this fraction of the correspondences are inliers ...
+MIRROR_CHECK_BELOW = 0.5
+#: ... and fails the pose when the mirrored cloud has more than this many times its inliers.
+MIRROR_FACTOR = 2.0
+#: RANSAC iterations of the mirror check (a mirrored fit worth reporting has a high inlier ratio and
+#: converges in far fewer; 5000 find a 10 %-inlier fit with 99 % probability).
+MIRROR_ITERATIONS = 5000
 _LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-10)
 
 
@@ -54,7 +66,8 @@ class PnPResult:
         t: (3,) translation (m) (zeros when failed).
         inliers: (K,) bool, reprojection error < threshold under the final pose
             and in front of the camera.
-        success: a pose with at least ``min_correspondences`` inliers was found.
+        success: a pose with at least ``min_correspondences`` inliers was found (and the
+            correspondences do not fit a mirrored cloud much better).
         reason: why it failed ("" on success).
         method: the RANSAC variant used.
     """
@@ -138,6 +151,7 @@ def solve_pnp(
     cfg: MatchingConfig,
     seed: int = 0,
     method: str | None = None,
+    check_mirror: bool = True,
 ) -> PnPResult:
     """Estimate the camera pose from 2-D/3-D correspondences.
 
@@ -150,6 +164,9 @@ def solve_pnp(
             ``pnp_confidence``, ``min_correspondences``.
         seed: RANSAC seed (USAC methods; see the module docstring).
         method: overrides ``cfg.pnp_method`` (benchmarks).
+        check_mirror: when fewer than ``MIRROR_CHECK_BELOW`` of the correspondences are inliers, also
+            solve for the point-reflected cloud; if that explains more than ``MIRROR_FACTOR`` x as many,
+            fail with a reason (points behind the camera, or a left-handed cloud frame).
 
     Returns:
         PnPResult; never raises for bad correspondences (success False with a reason).
@@ -173,30 +190,51 @@ def solve_pnp(
         return _fail(n, bad, method)
     Kd = np.asarray(K, np.float64).reshape(3, 3)
     dd = np.zeros(5) if dist is None else np.asarray(dist, np.float64).reshape(-1)
-    thr = float(cfg.pnp_reprojection_px)
     try:
-        ok, rvec, tvec, _ = _ransac(method, obj, img, Kd, dd, cfg, seed)
-        if not ok or rvec is None or not np.isfinite(rvec).all() or not np.isfinite(tvec).all():
-            return _fail(n, "RANSAC found no pose consistent with the correspondences", method)
-        R, _ = cv2.Rodrigues(rvec)
-        t = tvec.reshape(3)
-        for _ in range(2):  # refine on the inliers, re-select inliers, refine again
-            err, z = reprojection_errors(img, obj, Kd, dd, R, t)
-            inl = (err < thr) & (z > 0)
-            if inl.sum() < need:
-                break
-            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], Kd, dd, cv2.Rodrigues(R)[0],
-                                              t.reshape(3, 1).copy(), _LM_CRITERIA)
-            R, _ = cv2.Rodrigues(rvec)
-            t = tvec.reshape(3)
-        err, z = reprojection_errors(img, obj, Kd, dd, R, t)
-        inl = (err < thr) & (z > 0)
+        res = _solve(method, obj, img, Kd, dd, cfg, seed, need)
+        if check_mirror and res.num_inliers < MIRROR_CHECK_BELOW * n:
+            # Correspondences of points behind the camera (or of a mirrored, left-handed cloud) fit the
+            # point-reflected cloud -p: x_cam = R (-p) - t. A rigid pose explains only a few of them.
+            quick = replace(cfg, pnp_iterations=min(int(cfg.pnp_iterations), MIRROR_ITERATIONS))
+            mirrored = _solve(method, -obj, img, Kd, dd, quick, seed, need)
+            if mirrored.num_inliers >= need and mirrored.num_inliers > MIRROR_FACTOR * max(res.num_inliers, 1):
+                return PnPResult(
+                    res.R, res.t, res.inliers, False,
+                    f"the correspondences fit a mirrored cloud ({mirrored.num_inliers} vs {res.num_inliers} inliers): "
+                    "the matched points lie behind the camera, or the cloud's frame is left-handed (a flipped axis)",
+                    method,
+                )
     except cv2.error as exc:
         text = str(exc).strip()
         msg = text.splitlines()[-1].split(" error: ", 1)[-1] if text else "unknown error"
         return _fail(n, f"OpenCV could not solve PnP: {msg}", method)
+    return res
+
+
+def _solve(method, obj, img, Kd, dd, cfg: MatchingConfig, seed: int, need: int) -> PnPResult:
+    """RANSAC, then LM refinement on the inliers (twice); raises cv2.error."""
+    n = len(img)
+    thr = float(cfg.pnp_reprojection_px)
+    ok, rvec, tvec, _ = _ransac(method, obj, img, Kd, dd, cfg, seed)
+    if not ok or rvec is None or not np.isfinite(rvec).all() or not np.isfinite(tvec).all():
+        return _fail(n, "RANSAC found no pose consistent with the correspondences", method)
+    R, _ = cv2.Rodrigues(rvec)
+    t = tvec.reshape(3)
+    for _ in range(2):  # refine on the inliers, re-select inliers, refine again
+        err, z = reprojection_errors(img, obj, Kd, dd, R, t)
+        inl = (err < thr) & (z > 0)
+        if inl.sum() < need:
+            break
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], Kd, dd, cv2.Rodrigues(R)[0],
+                                          t.reshape(3, 1).copy(), _LM_CRITERIA)
+        R, _ = cv2.Rodrigues(rvec)
+        t = tvec.reshape(3)
     if not (np.isfinite(R).all() and np.isfinite(t).all()):
         return _fail(n, "the refined pose is not finite", method)
+    err, z = reprojection_errors(img, obj, Kd, dd, R, t)
+    inl = (err < thr) & (z > 0)
+    if not np.isfinite(err).all():
+        inl &= np.isfinite(err)
     if inl.sum() < need:
         return PnPResult(R, t, inl, False, f"only {int(inl.sum())} inliers; at least {need} are needed", method)
     return PnPResult(R, t, inl, True, "", method)

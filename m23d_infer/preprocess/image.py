@@ -21,11 +21,17 @@ from m23d_infer.preprocess.validate import validate_intrinsics
 
 __all__ = [
     "PreparedImage", "prepare_image", "to_float_image", "scale_intrinsics", "resize_depth", "validate_intrinsics",
-    "ASPECT_TOLERANCE",
+    "ASPECT_TOLERANCE", "MAX_UPSCALE",
 ]
 
 #: Largest relative difference between the image's and the model's aspect ratio (W/H).
 ASPECT_TOLERANCE = 0.01
+#: Largest upscaling factor (per axis) from the input image to the model's input. A smaller image
+#: (e.g. 10x10 px for a 160x160 model) holds too little detail to match and is refused, not blown up.
+MAX_UPSCALE = 4.0
+#: Integer images whose float copy would exceed this many bytes are first shrunk in their own dtype
+#: (INTER_AREA, ~1/255 quantisation) so that a 12-megapixel photo never costs a 150 MB float copy.
+_NATIVE_RESIZE_BYTES = 64 * 2**20
 #: Tolerance for float images slightly outside [0, 1] (clipped); further out is refused.
 _FLOAT_RANGE_TOL = 1e-3
 
@@ -54,6 +60,8 @@ def to_float_image(image) -> np.ndarray:
 
     Floats must already be in [0, 1]. Alpha is dropped.
     """
+    if image is None:
+        raise InputShapeError("the image is None (was the file read?)")
     img = np.asarray(image)
     if img.ndim not in (2, 3):
         raise InputShapeError(
@@ -114,14 +122,50 @@ def _check_aspect(h: int, w: int, th: int, tw: int, tol: float) -> None:
         )
 
 
-def prepare_image(image, K, target_hw: tuple[int, int], aspect_tolerance: float = ASPECT_TOLERANCE) -> PreparedImage:
+def _shrink_large_integer_image(image, th: int, tw: int):
+    """A large uint8/uint16 HxWxC image shrunk to (th, tw) in its own dtype, else ``image`` itself.
+
+    Only when the float copy would exceed ``_NATIVE_RESIZE_BYTES``, the image is larger than the target
+    on both axes and its aspect matches (otherwise the normal checks report the problem).
+    """
+    img = np.asarray(image) if image is not None else None
+    if img is None or img.dtype not in (np.uint8, np.uint16) or img.ndim not in (2, 3):
+        return image
+    if img.ndim == 3 and img.shape[2] not in (1, 3, 4):
+        return image
+    h, w = img.shape[:2]
+    c = img.shape[2] if img.ndim == 3 else 1
+    if h * w * min(c, 3) * 4 <= _NATIVE_RESIZE_BYTES or h <= th or w <= tw:
+        return image
+    if abs((w / h) / (tw / th) - 1.0) > ASPECT_TOLERANCE:
+        return image
+    small = cv2.resize(np.ascontiguousarray(img[:, :, :3] if c == 4 else img), (tw, th), interpolation=cv2.INTER_AREA)
+    return small
+
+
+def _check_size(h: int, w: int, th: int, tw: int, max_upscale: float) -> None:
+    min_h, min_w = int(np.ceil(th / max_upscale)), int(np.ceil(tw / max_upscale))
+    if h < min_h or w < min_w:
+        raise InputShapeError(
+            f"the image is {w}x{h} px, too small for the model's {tw}x{th} input (at most {max_upscale:g}x "
+            f"upscaling: at least {min_w}x{min_h} px); pass the camera's full-resolution image"
+        )
+
+
+def prepare_image(
+    image, K, target_hw: tuple[int, int], aspect_tolerance: float = ASPECT_TOLERANCE, max_upscale: float = MAX_UPSCALE
+) -> PreparedImage:
     """Convert, resize and normalise an image for the matcher.
+
+    Any size from ``target / max_upscale`` up is accepted (larger images are
+    downsampled with INTER_AREA, K scaled to match).
 
     Args:
         image: HxW grey, HxWx3 RGB or HxWx4 RGBA; uint8, uint16 or float in [0, 1].
         K: (3, 3) intrinsics of ``image`` (pixels, OpenCV convention).
         target_hw: (H', W') model input size.
         aspect_tolerance: largest relative aspect-ratio difference accepted.
+        max_upscale: largest upscaling factor per axis (smaller images are refused).
 
     Returns:
         PreparedImage (tensor (1,1,H',W') f32, K scaled, rgb (H',W',3) uint8, scale (sx, sy)).
@@ -129,15 +173,17 @@ def prepare_image(image, K, target_hw: tuple[int, int], aspect_tolerance: float 
     Raises:
         InputShapeError, ImageAspectError, IntrinsicsError.
     """
-    img = to_float_image(image)
-    h, w = img.shape[:2]
-    k = validate_intrinsics(K, (h, w))
     th, tw = int(target_hw[0]), int(target_hw[1])
     if th <= 0 or tw <= 0:
         raise InputShapeError(f"target size must be positive, got {target_hw}")
+    raw = _shrink_large_integer_image(image, th, tw)
+    img = to_float_image(raw)
+    h, w = (img.shape[:2] if raw is image else np.asarray(image).shape[:2])
+    _check_size(h, w, th, tw, max_upscale)
+    k = validate_intrinsics(K, (h, w))
     _check_aspect(h, w, th, tw, aspect_tolerance)
     sx, sy = tw / w, th / h
-    if (h, w) != (th, tw):
+    if img.shape[:2] != (th, tw):
         img = cv2.resize(img, (tw, th), interpolation=_interpolation(sx, sy))
         if img.ndim == 2:
             img = img[:, :, None]

@@ -12,12 +12,28 @@ import numpy as np
 from m23d_infer.config import MatchingConfig
 from m23d_infer.errors import InputShapeError, IntrinsicsError
 
-__all__ = ["validate_intrinsics", "validate_cloud", "PRINCIPAL_POINT_MARGIN", "MAX_INVALID_POINT_FRACTION"]
+__all__ = [
+    "validate_intrinsics", "validate_cloud", "validate_distortion", "check_cloud_extent", "check_point_spacing",
+    "PRINCIPAL_POINT_MARGIN", "MAX_INVALID_POINT_FRACTION", "MAX_CLOUD_EXTENT", "MAX_COORDINATE", "DISTORTION_SIZES",
+]
 
 #: The principal point may lie at most this fraction of the image size outside the image.
 PRINCIPAL_POINT_MARGIN = 0.25
 #: Up to this fraction of non-finite cloud rows are dropped with a warning; more is refused.
 MAX_INVALID_POINT_FRACTION = 0.10
+#: Largest robust extent (m, 0.5th..99.5th percentile range along an axis) of a cloud. m23d models work on
+#: indoor scenes in metres (2.5 cm voxels, <= 6 m depth); a cloud larger than this is almost always in
+#: millimetres (or an uncropped large scan). After the max_points cap it would be too sparse to match anyway.
+MAX_CLOUD_EXTENT = 100.0
+#: Largest |coordinate| accepted (m): float64 still resolves 0.1 um there (geo-referenced clouds are fine,
+#: the registrar re-centres them before the float32 network inputs).
+MAX_COORDINATE = 1e9
+#: Numbers of OpenCV distortion coefficients accepted.
+DISTORTION_SIZES = (4, 5, 8, 12, 14)
+#: Rows used to estimate a cloud's extent (percentiles on a strided subsample: O(1) memory in N).
+_EXTENT_SAMPLE = 200_000
+#: Points whose nearest-neighbour distance estimates the spacing of a cloud.
+_SPACING_SAMPLE = 2000
 #: Tolerance on the zero entries and the last row of K.
 _K_TOL = 1e-6
 
@@ -70,17 +86,21 @@ def validate_cloud(
     points,
     min_points: int = MatchingConfig.min_correspondences,
     max_invalid_fraction: float = MAX_INVALID_POINT_FRACTION,
+    dtype=np.float32,
 ) -> np.ndarray:
-    """Check a point cloud and return its coordinates as (N, 3) float32 (m).
+    """Check a point cloud and return its coordinates as (N, 3) ``dtype`` (float32 by default; m).
 
     Columns beyond the first three (colours, normals) are ignored. Rows with
     NaN/Inf are dropped with a ``UserWarning`` when they are at most
     ``max_invalid_fraction`` of the cloud, refused otherwise.
 
     Raises:
-        InputShapeError: not 2-D, fewer than 3 columns, non-numeric, empty,
-            fewer than ``min_points`` finite points, or all points identical.
+        InputShapeError: None, not 2-D, fewer than 3 columns, non-numeric, empty,
+            fewer than ``min_points`` finite points, all points identical, or
+            coordinates beyond ``MAX_COORDINATE``.
     """
+    if points is None:
+        raise InputShapeError("the point cloud is None; pass an (N, 3) array of x, y, z in metres")
     try:
         p = np.asarray(points)
     except (TypeError, ValueError) as exc:
@@ -93,7 +113,7 @@ def validate_cloud(
         raise InputShapeError(f"the point cloud needs 3 columns (x, y, z), got shape {p.shape}")
     if p.shape[0] == 0:
         raise InputShapeError("the point cloud is empty")
-    xyz = p[:, :3].astype(np.float64)
+    xyz = p[:, :3].astype(np.float64, copy=False)
     finite = np.isfinite(xyz).all(axis=1)
     n_bad = int((~finite).sum())
     if n_bad:
@@ -105,8 +125,89 @@ def validate_cloud(
             )
         warnings.warn(f"dropped {n_bad} of {len(xyz)} points with NaN/Inf coordinates", UserWarning, stacklevel=2)
         xyz = xyz[finite]
+    if len(xyz) and not (np.abs(xyz) <= MAX_COORDINATE).all():
+        raise InputShapeError(
+            f"the point cloud has coordinates up to {np.abs(xyz).max():.3g}, farther than {MAX_COORDINATE:g} m from the "
+            "origin; expected metres (subtract a local origin first)"
+        )
     if len(xyz) < min_points:
         raise InputShapeError(f"the point cloud has {len(xyz)} valid points; at least {min_points} are needed")
     if np.all(xyz.max(axis=0) - xyz.min(axis=0) == 0):
         raise InputShapeError(f"all {len(xyz)} points are identical ({xyz[0].tolist()}); the cloud has no extent")
-    return np.ascontiguousarray(xyz, dtype=np.float32)
+    return np.ascontiguousarray(xyz, dtype=dtype)
+
+
+def _robust_ranges(points: np.ndarray) -> np.ndarray:
+    step = max(1, len(points) // _EXTENT_SAMPLE)
+    sample = np.asarray(points[::step], np.float64)
+    lo, hi = np.percentile(sample, [0.5, 99.5], axis=0)
+    return hi - lo
+
+
+def check_cloud_extent(points: np.ndarray, max_extent: float = MAX_CLOUD_EXTENT) -> None:
+    """Refuse a cloud whose robust extent exceeds ``max_extent`` metres (millimetres or an uncropped scan).
+
+    The extent is the 0.5th..99.5th percentile range per axis, so a few stray far points do not count.
+
+    Raises:
+        InputShapeError: saying the extent and suggesting to divide by 1000 or to crop.
+    """
+    ranges = _robust_ranges(points)
+    big = float(ranges.max())
+    if big > max_extent:
+        dims = " x ".join(f"{r:.4g}" for r in ranges)
+        raise InputShapeError(
+            f"the point cloud spans {dims} (units as given), more than {max_extent:g} m: m23d expects metres "
+            f"(indoor scenes). If the cloud is in millimetres, divide it by 1000; if it is a large scan, crop it "
+            "to the part the camera sees"
+        )
+
+
+def check_point_spacing(points0: np.ndarray, voxel_size: float, max_spacing: float) -> None:
+    """Refuse a voxelised cloud whose median nearest-neighbour spacing exceeds ``max_spacing`` (m).
+
+    Args:
+        points0: (N, 3) the cloud after voxelisation at ``voxel_size`` (m).
+        voxel_size: the model's stage-0 voxel (m), for the message.
+        max_spacing: largest accepted median spacing; the registrar uses the model's largest
+            neighbour-search radius (beyond it no point has a neighbour at any stage).
+
+    Raises:
+        InputShapeError: the cloud is far sparser than the model's voxel size (wrong units?).
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points0, np.float64)
+    if len(pts) < 2:
+        return
+    step = max(1, len(pts) // _SPACING_SAMPLE)
+    d, _ = cKDTree(pts).query(pts[::step], k=2)
+    spacing = float(np.median(d[:, 1]))
+    if spacing > max_spacing:
+        raise InputShapeError(
+            f"the point cloud's median point spacing is {spacing:.4g} (units as given), {spacing / voxel_size:.0f}x the "
+            f"model's {voxel_size:g} m voxel size: the points are too far apart to match. m23d expects metres: if the "
+            "cloud is in millimetres divide it by 1000 (centimetres: by 100); otherwise pass a denser cloud"
+        )
+
+
+def validate_distortion(dist) -> np.ndarray | None:
+    """Check OpenCV distortion coefficients: None, or 4, 5, 8, 12 or 14 finite numbers -> (n,) float64.
+
+    Raises:
+        InputShapeError: wrong count, non-numeric or NaN/Inf.
+    """
+    if dist is None:
+        return None
+    try:
+        d = np.array(dist, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InputShapeError(f"distortion coefficients must be numbers: {exc}") from None
+    if d.size not in DISTORTION_SIZES:
+        raise InputShapeError(
+            f"distortion takes {', '.join(map(str, DISTORTION_SIZES))} OpenCV coefficients (k1, k2, p1, p2[, k3, ...]), "
+            f"got {d.size}"
+        )
+    if not np.isfinite(d).all():
+        raise InputShapeError("distortion coefficients contain NaN or Inf")
+    return d

@@ -1,0 +1,67 @@
+"""Training samples: augmentation keeps the ground truth consistent; randomness is reproducible."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from m23d_infer.config import get_config
+from m23d.train.config import TrainConfig
+from m23d.train.dataset import PairDataset, augmentation_transform, find_split, rotation_matrix
+from m23d.train.toy_data import write_box_room_split
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return write_box_room_split(tmp_path_factory.mktemp("toyds"), num_train=2, num_val=1, num_points=1500, seed=4)
+
+
+def test_augmentation_transform_is_rigid_about_the_centroid():
+    cfg = TrainConfig(aug_translation_std=0.0)
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(size=(100, 3)) + [3.0, -1.0, 2.0]
+    A = augmentation_transform(cloud, cfg, rng)
+    R = A[:3, :3]
+    assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    moved = cloud @ R.T + A[:3, 3]
+    assert np.allclose(moved.mean(0), cloud.mean(0))  # rotation about the centroid, no translation here
+    # at most 0.1*pi/sqrt(3) per axis
+    lim = cfg.aug_rotation_rad
+    for angles in ([lim, 0, 0], [0, -lim, 0], [0, 0, lim]):
+        assert np.isclose(np.degrees(np.arccos((np.trace(rotation_matrix(np.array(angles))) - 1) / 2)), np.degrees(lim))
+
+
+def test_augmented_sample_keeps_the_ground_truth(toy):
+    cfg = get_config("tiny")
+    tc = TrainConfig(points_cap=1500, aug_noise=0.0)
+    plain = PairDataset(find_split(toy, "train"), cfg, tc, neighbor_limits=(4, 10, 26, 40), augment=False)
+    aug = PairDataset(find_split(toy, "train"), cfg, tc, neighbor_limits=(4, 10, 26, 40), augment=True)
+    a, b = plain.load(0, 0), aug.load(0, 0)
+    assert not np.allclose(a.T_cam_from_cloud, b.T_cam_from_cloud)
+    # the camera-frame cloud is (up to re-voxelisation) the same: GT pairs survive the augmentation
+    assert len(b.fine_gt) > 0.8 * len(a.fine_gt) > 100
+    assert len(b.coarse_gt) > 0.7 * len(a.coarse_gt) > 10
+    cam_a = a.pcd_geom.points_cam.numpy()
+    cam_b = b.pcd_geom.points_cam.numpy()
+    assert np.allclose(cam_a.mean(0), cam_b.mean(0), atol=0.05)
+    # same (seed, epoch, index) -> same sample; another epoch -> another augmentation
+    again = aug.load(0, 0)
+    assert np.array_equal(again.pyramid.points[0], b.pyramid.points[0])
+    assert not np.array_equal(aug.load(0, 1).pyramid.points[0], b.pyramid.points[0])
+
+
+def test_sample_inputs_fit_the_matcher(toy):
+    from m23d.models import build_matcher
+
+    cfg = get_config("tiny")
+    ds = PairDataset(find_split(toy, "val"), cfg, TrainConfig(points_cap=1500), neighbor_limits=(4, 10, 26, 40))
+    s = ds.load(0)
+    assert s.image.shape == (1, 1, 160, 160)
+    assert len(s.points) == cfg.points.num_stages and s.points[0].shape[0] <= 1500
+    with torch.no_grad():
+        img_coarse, img_fine, pcd_coarse, pcd_fine = build_matcher(cfg)(*s.graph_inputs())
+    assert img_coarse.shape[0] == s.image_patches.num_nodes == len(s.img_node_valid)
+    assert pcd_coarse.shape[0] == s.point_patches.num_nodes
+    assert int(s.coarse_gt.img_nodes.max()) < img_coarse.shape[0]
+    assert int(s.fine_gt.pixels.max()) < img_fine.shape[2] * img_fine.shape[3]
+    assert int(s.fine_gt.points.max()) < pcd_fine.shape[0]

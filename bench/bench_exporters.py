@@ -31,7 +31,10 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=20000)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--exporters", default="torchscript,dynamo")
+    ap.add_argument("--threads", type=int, default=None, help="torch and ORT intra-op threads (default: theirs)")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     torch.manual_seed(0)
     cfg = get_config(args.config)
@@ -47,7 +50,7 @@ def main() -> None:
             report = export_matcher(
                 matcher, cfg, limits, Path(tmp) / f"{exporter}.onnx", verify=False, opset=opset, exporter=exporter
             )
-            graphs[exporter] = MatcherGraph(report.path, providers=["CPUExecutionProvider"])
+            graphs[exporter] = MatcherGraph(report.path, providers=["CPUExecutionProvider"], num_threads=args.threads)
             print(f"{exporter}: export {report.export_seconds:.1f} s, {report.file_bytes / 1e6:.1f} MB")
         ref = run_eager(matcher, inputs)  # warm-up
         for name, g in graphs.items():

@@ -83,13 +83,17 @@ def input_sets(cfg, num_points: int, sets: int, seed: int = 0):
     return out
 
 
-def run(model: Path, calls: int, threads: int | None, num_points: int, sets: int) -> dict:
+def run(model: Path, calls: int, threads: int | None, num_points: int | None, sets: int) -> dict:
     from m23d_infer import Registrar
 
     reg = Registrar(model, num_threads=threads)
+    if num_points is None:
+        num_points = 3000 if reg.config.name == "tiny" else 20000
     data = input_sets(reg.config, num_points, sets)
     marks = sorted({1, *[round(calls * k / 4) for k in range(1, 5)]})
     rows, times = [], []
+    print(f"{model.name} ({reg.config.name}, {reg.config.image_width}x{reg.config.image_height}): {calls} register() "
+          f"calls cycling {len(data)} input set(s) of {[len(d[1]) for d in data]} points, {threads} threads", flush=True)
     base = rss_mib()
     for i in range(1, calls + 1):
         image, cloud, K = data[(i - 1) % len(data)]
@@ -134,16 +138,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.calls < 4:
         ap.error("--calls must be >= 4")
-    points = args.points or (3000 if args.config == "tiny" and args.model is None else 20000)
     with tempfile.TemporaryDirectory() as tmp:
         model = args.model
         if model is None:
             t = time.perf_counter()
             model = export_random(args.config, Path(tmp))
             print(f"exported a random {args.config} model in {time.perf_counter() - t:.0f} s", flush=True)
-        print(f"{args.calls} register() calls, {points} points, {1 if args.same else args.sets} input set(s), "
-              f"{args.threads} threads", flush=True)
-        out = run(model, args.calls, args.threads, points, 1 if args.same else args.sets)
+        out = run(model, args.calls, args.threads, args.points, 1 if args.same else args.sets)
     print(f"growth: {out['growth_from_call1_mib']:+.1f} MiB from call 1, {out['growth_from_warm_mib']:+.1f} MiB from "
           f"call {out['rows'][1]['call']} ({out['growth_per_call_after_warm_kib']:+.1f} KiB/call); "
           f"after malloc_trim {out['rss_after_malloc_trim_mib']:.1f} MiB; peak {out['peak_rss_mib']:.1f} MiB; "

@@ -45,6 +45,7 @@ def train(
     imae_start_epoch: Optional[int] = typer.Option(None, "--imae-start-epoch", help="Epoch the image MAE starts (1)."),
     points_cap: Optional[int] = typer.Option(None, "--points-cap", help="Stage-0 points per cloud (30000)."),
     checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", help="Steps between checkpoints (500)."),
+    epoch_pairs: Optional[int] = typer.Option(None, "--epoch-pairs", help="Pairs per epoch, drawn at random (default: all)."),
     max_val_pairs: Optional[int] = typer.Option(None, "--max-val-pairs", help="Validate on at most this many pairs."),
     device: Optional[str] = typer.Option(None, "--device", help="auto (CUDA when available) | cpu | cuda | cuda:N."),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (1 is fastest on a busy CPU)."),
@@ -61,7 +62,7 @@ def train(
             "epochs": epochs, "max_steps": max_steps, "mask_strategy": mask_strategy, "seed": seed,
             "image_mae": image_mae, "point_mae": point_mae, "cross_modal": cross_modal, "lr": lr,
             "rl_warmup_epochs": rl_warmup_epochs, "imae_start_epoch": imae_start_epoch, "points_cap": points_cap,
-            "checkpoint_every": checkpoint_every, "max_val_pairs": max_val_pairs, "device": device,
+            "checkpoint_every": checkpoint_every, "max_val_pairs": max_val_pairs, "epoch_pairs": epoch_pairs, "device": device,
             "num_threads": threads,
         }.items()
         if v is not None

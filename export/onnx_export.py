@@ -214,6 +214,47 @@ def _dynamic_axes(num_stages: int) -> dict[str, dict[int, str]]:
     return axes
 
 
+def inline_initializer_identities(graph) -> int:
+    """Drop ``Identity(initializer)`` nodes of an onnx.GraphProto, reading the initializer directly.
+
+    The TorchScript exporter de-duplicates initializers with equal values (a
+    fresh model has many equal GroupNorm weights) and routes the duplicates
+    through such Identity nodes; ONNX Runtime 1.32's graph optimizer then fails
+    to load the model ("... is not a graph input, initializer, or output of a
+    previous node"), although it is valid ONNX. Returns the number of nodes removed.
+    """
+    inits = {i.name for i in graph.initializer}
+    outputs = {o.name for o in graph.output}
+    rename = {}
+    keep = []
+    for node in graph.node:
+        if node.op_type == "Identity" and node.input[0] in inits and node.output[0] not in outputs:
+            rename[node.output[0]] = node.input[0]
+        else:
+            keep.append(node)
+    if not rename:
+        return 0
+
+    def _rewrite(nodes):
+        for node in nodes:
+            for i, name in enumerate(node.input):
+                if name in rename:
+                    node.input[i] = rename[name]
+            for attr in node.attribute:  # subgraphs may read outer-scope names
+                for g in [attr.g] if attr.HasField("g") else list(attr.graphs):
+                    _rewrite(g.node)
+
+    _rewrite(keep)
+    copies = []
+    for node in keep:
+        c = type(node)()
+        c.CopyFrom(node)
+        copies.append(c)
+    del graph.node[:]
+    graph.node.extend(copies)
+    return len(rename)
+
+
 def _export_graph(matcher: Matcher, args: tuple, path: Path, opset: int, exporter: str):
     """Run the chosen torch exporter; returns the onnx.ModelProto (weights inline)."""
     import onnx
@@ -236,7 +277,9 @@ def _export_graph(matcher: Matcher, args: tuple, path: Path, opset: int, exporte
                 do_constant_folding=True,
                 dynamo=False,
             )
-            return onnx.load(str(path))
+            model = onnx.load(str(path))
+            inline_initializer_identities(model.graph)
+            return model
         from torch.export import Dim
 
         shapes = [{2: Dim.AUTO, 3: Dim.AUTO}] + [{0: Dim.AUTO, 1: Dim.AUTO} for _ in names[1:]]
@@ -350,7 +393,12 @@ def export_matcher(
         tolerance=tolerance,
     )
     if verify:
-        report.verification = verify_onnx(tmp, matcher, limits, cases, log)
+        try:
+            report.verification = verify_onnx(tmp, matcher, limits, cases, log)
+        except M23DError as exc:
+            if isinstance(exc, ExportError):
+                raise
+            raise ExportError(f"the exported graph does not load in the runtime: {exc}") from exc
         bad = [r for r in report.verification if not r.rel_error <= tolerance]
         if bad:
             worst = max(bad, key=lambda r: r.rel_error)
@@ -358,6 +406,13 @@ def export_matcher(
                 f"ONNX Runtime disagrees with PyTorch: {worst.output} at {worst.case} has relative error "
                 f"{worst.rel_error:.2e} > {tolerance:.0e}; the unverified graph is at {tmp}\n{report.table()}"
             )
+    else:  # at least make sure the runtime accepts the file
+        from m23d_infer.graph import MatcherGraph
+
+        try:
+            MatcherGraph(tmp, providers=["CPUExecutionProvider"])
+        except M23DError as exc:
+            raise ExportError(f"the exported graph does not load in the runtime: {exc}") from exc
     os.replace(tmp, out_path)
     return report
 

@@ -79,7 +79,8 @@ class Registrar:
         seed: non-negative integer seeding everything random in a registration: the RANSAC of the
             PnP (OpenCV USAC ``randomGeneratorState``, per call, no global state) and the
             ``max_points`` subsample. The same inputs and seed give the same pose, bit for bit,
-            from any Registrar over the same model file, from any thread.
+            from any Registrar over the same model file (same providers and ``num_threads``),
+            from any thread (tests/test_threads.py).
         max_points: cap on the cloud after voxelisation at the model's voxel size (default
             ``DEFAULT_MAX_POINTS`` = 30000; at least 16); beyond it a seeded random subsample is
             kept. Everything after voxelisation (neighbour pyramid, graph, matching, PnP) is

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -23,10 +24,9 @@ class PointGroupNorm(nn.Module):
 
     Input/output: (N, C). All N points form one "image" of C channels, as in
     KPConv/GeoTransformer: the statistics of a group run over all points and
-    the group's channels (biased variance, eps inside the square root). Same
-    result as ``nn.GroupNorm`` on ``x.T[None]``, computed in the (N, C) layout:
-    column reductions and one scale/shift, 3x faster on CPU than the two
-    transposed copies; two-pass variance (no E[x^2] - E[x]^2 cancellation).
+    the group's channels. (Computing it in the (N, C) layout with column
+    reductions was 8 % faster in eager but 12 % slower in ONNX Runtime than
+    this transposed GroupNorm, which ORT runs as InstanceNormalization.)
     """
 
     def __init__(self, channels: int, max_groups: int, eps: float = 1e-5):
@@ -36,16 +36,9 @@ class PointGroupNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(channels))
         self.bias = nn.Parameter(torch.zeros(channels))
 
-    def _group_mean(self, values: torch.Tensor) -> torch.Tensor:
-        """(C,) per-channel values -> (C,) mean over each channel's group."""
-        g, c = self.num_groups, self.num_channels
-        return values.reshape(g, -1).mean(dim=1, keepdim=True).expand(g, c // g).reshape(c)
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        mean = self._group_mean(x.mean(dim=0))
-        var = self._group_mean(((x - mean) ** 2).mean(dim=0))
-        scale = self.weight * torch.rsqrt(var + self.eps)
-        return x * scale + (self.bias - mean * scale)
+        y = F.group_norm(x.transpose(0, 1).unsqueeze(0), self.num_groups, self.weight, self.bias, self.eps)
+        return y.squeeze(0).transpose(0, 1)
 
     def extra_repr(self) -> str:
         return f"{self.num_groups}, {self.num_channels}, eps={self.eps}"

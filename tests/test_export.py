@@ -124,3 +124,18 @@ def test_cli_export(tiny_ckpt, tmp_path):
     res = runner.invoke(app, ["export", str(tmp_path / "missing.pt"), "--no-verify"])
     assert res.exit_code == 2
     assert "does not exist" in res.output and "Traceback" not in res.output
+
+
+def test_identity_of_initializer_is_inlined():
+    from onnx import TensorProto, helper, numpy_helper
+
+    from m23d.export.onnx_export import inline_initializer_identities
+
+    w = numpy_helper.from_array(np.ones(2, np.float32), "w")
+    nodes = [helper.make_node("Identity", ["w"], ["w2"]), helper.make_node("Add", ["x", "w2"], ["y"])]
+    graph = helper.make_graph(
+        nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2])], [w],
+    )
+    assert inline_initializer_identities(graph) == 1
+    assert [n.op_type for n in graph.node] == ["Add"] and list(graph.node[0].input) == ["x", "w"]

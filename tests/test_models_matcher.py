@@ -1,5 +1,4 @@
 """Matcher shapes, normalisation and the encode/match_tokens split (tiny config)."""
-import numpy as np
 import pytest
 import torch
 
@@ -130,3 +129,17 @@ def test_presets_build_and_paper_size_is_near_published():
     paper = count_parameters(build_matcher(get_config("paper")))
     assert 27e6 < paper < 31e6  # 2D3D-MATR: 28.2 M, M23D: 28.6 M
     assert count_parameters(build_matcher(get_config("small"))) < paper / 4
+
+
+def test_point_group_norm_equals_group_norm():
+    from m23d.models.layers import PointGroupNorm
+
+    torch.manual_seed(0)
+    norm = PointGroupNorm(48, 32)
+    with torch.no_grad():
+        norm.weight.normal_()
+        norm.bias.normal_()
+    ref = torch.nn.GroupNorm(norm.num_groups, 48)
+    ref.load_state_dict(norm.state_dict())
+    x = torch.randn(300, 48) * 3 + 1
+    torch.testing.assert_close(norm(x), ref(x.T[None])[0].T)

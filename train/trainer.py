@@ -364,7 +364,9 @@ def train(
         "train_config": tcfg.to_dict(),
     }
 
-    n = len(train_ds)
+    # An epoch is a fresh random draw of `epoch_pairs` pairs (the whole split by default), so that the
+    # per-epoch schedule (lr decay, MAE start, RL warm-up, validation) also works on CPU budgets.
+    n = len(train_ds) if tcfg.epoch_pairs is None else min(tcfg.epoch_pairs, len(train_ds))
     total_steps = tcfg.epochs * n if tcfg.max_steps is None else min(tcfg.epochs * n, tcfg.max_steps)
     validation: list[dict] = []
     last_terms: dict[str, float] = {}
@@ -376,7 +378,7 @@ def train(
     with progress_bar(total=total_steps, desc=f"train {cfg.name}", unit="step", enabled=tcfg.progress) as bar:
         bar.update(min(prog.step, total_steps))
         while prog.epoch < tcfg.epochs and prog.step < total_steps:
-            order = _epoch_order(tcfg.seed, prog.epoch, n)
+            order = _epoch_order(tcfg.seed, prog.epoch, len(train_ds))[:n]
             while prog.position < n and prog.step < total_steps:
                 t0 = time.perf_counter()
                 index = int(order[prog.position])

@@ -6,8 +6,10 @@
     options: --calls 200  --threads 2  --sets 4 (input sets cycled; different point counts, so the
              graph's dynamic shapes change between calls)  --same (one input set)  --json OUT
 
-Prints RSS (from /proc/self/statm) after call 1, 50, 100, 150, 200 (every --calls/4), the growth
-from call 1 and from call 50 (after warm-up) to the end, and the RSS after ``malloc_trim(0)``
+Prints RSS (from /proc/self/statm) after call 1, 50, 100, 150, 200 (every --calls/4) and its
+maximum over the calls since the previous mark (RSS after a call depends on which input set ran
+last, so growth compares these window maxima): the growth from call 1 and from the window ending
+at call 50 (after warm-up) to the last window, and the RSS after ``malloc_trim(0)``
 at the end: growth that malloc_trim gives back is allocator caching, not a leak. Without
 --model, a random-initialised model of --config is exported once into a temporary folder (needs
 torch; the runtime itself never imports it). With random weights RANSAC runs to its iteration
@@ -95,18 +97,25 @@ def run(model: Path, calls: int, threads: int | None, num_points: int | None, se
     print(f"{model.name} ({reg.config.name}, {reg.config.image_width}x{reg.config.image_height}): {calls} register() "
           f"calls cycling {len(data)} input set(s) of {[len(d[1]) for d in data]} points, {threads} threads", flush=True)
     base = rss_mib()
+    window: list[float] = []
     for i in range(1, calls + 1):
         image, cloud, K = data[(i - 1) % len(data)]
         t = time.perf_counter()
         res = reg.register(image, cloud, K)
         times.append(time.perf_counter() - t)
         del res
+        window.append(rss_mib())
         if i in marks:
             gc.collect()
-            rows.append({"call": i, "rss_mib": rss_mib()})
-            print(f"  call {i:4d}: RSS {rows[-1]['rss_mib']:8.1f} MiB", flush=True)
+            rows.append({"call": i, "rss_mib": rss_mib(), "window_max_mib": max(window)})
+            window = []
+            print(f"  call {i:4d}: RSS {rows[-1]['rss_mib']:8.1f} MiB (max since the last mark "
+                  f"{rows[-1]['window_max_mib']:8.1f} MiB)", flush=True)
     trimmed = rss_mib() if malloc_trim() else float("nan")
-    first, warm, last = rows[0]["rss_mib"], rows[1]["rss_mib"] if len(rows) > 1 else rows[0]["rss_mib"], rows[-1]["rss_mib"]
+    # RSS after a call depends on which input set ran last; compare the maxima over the windows between marks.
+    first = rows[0]["window_max_mib"]
+    warm = rows[1]["window_max_mib"] if len(rows) > 1 else first
+    last = rows[-1]["window_max_mib"]
     return {
         "model": str(model),
         "config": reg.config.name,
@@ -145,8 +154,9 @@ def main(argv=None) -> int:
             model = export_random(args.config, Path(tmp))
             print(f"exported a random {args.config} model in {time.perf_counter() - t:.0f} s", flush=True)
         out = run(model, args.calls, args.threads, args.points, 1 if args.same else args.sets)
-    print(f"growth: {out['growth_from_call1_mib']:+.1f} MiB from call 1, {out['growth_from_warm_mib']:+.1f} MiB from "
-          f"call {out['rows'][1]['call']} ({out['growth_per_call_after_warm_kib']:+.1f} KiB/call); "
+    print(f"growth of the window maxima: {out['growth_from_call1_mib']:+.1f} MiB from call 1, "
+          f"{out['growth_from_warm_mib']:+.1f} MiB from call {out['rows'][1]['call']} "
+          f"({out['growth_per_call_after_warm_kib']:+.1f} KiB/call); "
           f"after malloc_trim {out['rss_after_malloc_trim_mib']:.1f} MiB; peak {out['peak_rss_mib']:.1f} MiB; "
           f"median call {1000 * out['median_call_s']:.0f} ms")
     if args.json:

@@ -5,15 +5,19 @@ by ``m23d_infer.graph_io``) with a dynamic image height/width, dynamic point
 counts N_i and dynamic neighbour counts K_i at every stage. Training-only parts
 (MAE, RL) are not in the matcher and never reach the file.
 
-Exporters (``exporter=``), measured on the 2-core CPU machine (see
-``bench/bench_exporters.py`` and the report in the export issue):
+Exporters (``exporter=``), measured on the 2-core CPU machine with
+``bench/bench_exporters.py`` (random weights, 20k points, medians of 5-7 runs):
 
 * ``"torchscript"`` (``torch.onnx.export(dynamo=False)``, opset 17, ``dynamic_axes``):
-  the default; exports in seconds, and ORT runs it as fast as the dynamo graph.
+  the default. Exports in 2-7 s (small) / 5-22 s (paper); ORT runs its graph as
+  fast as the dynamo one (small 240x320: 0.89 vs 0.92 s; eager 2.9 s).
+  Its initializer de-duplication routes equal-valued weights through
+  ``Identity`` nodes that ORT 1.32's optimizer then fails to load; see
+  :func:`inline_initializer_identities`, applied to every export.
 * ``"dynamo"`` (``torch.export`` + onnxscript, opset >= 18, ``Dim.AUTO`` shapes):
-  about 8x slower to export. Its graph optimizer folds ``x + 1e-8`` into ``x``
-  (an "add zero"), which turned 1 / (d^2 + eps) into inf for coincident points;
-  the network therefore clamps instead of adding epsilons.
+  40-95 s to export, same accuracy and ORT speed. Its graph optimizer folds
+  ``x + 1e-8`` into ``x`` (an "add zero"), which turned 1 / (d^2 + eps) into inf
+  for coincident points; the network therefore clamps instead of adding epsilons.
 
 Verification: ORT (through the runtime's own ``m23d_infer.graph.MatcherGraph``,
 so the runtime's metadata and input checks run too) against PyTorch eager on the

@@ -21,7 +21,8 @@ class Registration:
         inliers: (K,) bool, RANSAC inliers of the final pose.
         success: True only when a pose passed the acceptance rule; see ``reason`` otherwise.
         reason: why registration failed ("" on success).
-        confidence: in [0, 1], from the inlier support (higher = more trustworthy).
+        confidence: in [0, 1], from the inlier support (higher = more trustworthy); 0 when
+            ``success`` is False.
         inlier_coverage: in [0, 1], the fraction of the cells of a ``coverage_grid`` x ``coverage_grid``
             grid over the image that hold at least one inlier (MatchingConfig).
         timings: seconds per stage: ``preprocess``, ``graph``, ``postprocess``, ``pnp``,

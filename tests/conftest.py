@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 from pathlib import Path
 
@@ -16,9 +17,9 @@ _MODEL_SOURCES = ("models", "export", "m23d_infer/config.py", "m23d_infer/graph_
 
 
 def _model_key() -> str:
-    import torch
+    from importlib.metadata import version
 
-    h = hashlib.sha256(torch.__version__.encode())
+    h = hashlib.sha256(version("torch").encode())
     for name in _MODEL_SOURCES:
         p = ROOT / name
         for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:
@@ -38,12 +39,8 @@ def tiny_model_path(request, tmp_path_factory):
     Random weights: the matches are meaningless, so tests use it for plumbing,
     robustness and determinism, never for accuracy.
     """
-    torch = pytest.importorskip("torch")
-    from m23d.export.onnx_export import export_matcher
-    from m23d.models import build_matcher
-    from m23d.models.example_inputs import default_neighbor_limits
-    from m23d_infer.config import tiny_config
-
+    if importlib.util.find_spec("torch") is None:
+        pytest.skip("torch is needed to export the test model")
     cache = getattr(request.config, "cache", None)
     if cache is not None and not os.environ.get("M23D_TEST_NO_MODEL_CACHE"):
         folder = Path(cache.mkdir("m23d_tiny_model"))
@@ -51,6 +48,13 @@ def tiny_model_path(request, tmp_path_factory):
         folder = tmp_path_factory.mktemp("tiny_model")
     path = folder / f"tiny-{_model_key()}.onnx"
     if not path.is_file():
+        import torch
+
+        from m23d.export.onnx_export import export_matcher
+        from m23d.models import build_matcher
+        from m23d.models.example_inputs import default_neighbor_limits
+        from m23d_infer.config import tiny_config
+
         cfg = tiny_config()
         torch.manual_seed(0)
         tmp = folder / f"tmp-{os.getpid()}.onnx"
@@ -70,10 +74,15 @@ def tiny_registrar(tiny_model_path):
 @pytest.fixture(scope="session")
 def tiny_scene():
     """A small matching image/cloud/K triple for the tiny model: (image uint8 160x160x3, cloud (N,3) m, K)."""
-    from m23d.models.example_inputs import synthetic_cloud
+    from m23d_infer.preprocess.pyramid import voxel_downsample
 
     rng = np.random.default_rng(0)
-    cloud = synthetic_cloud(1500, 0.025, seed=0) + np.array([-0.5, -0.5, 1.5], np.float32)
+    u, v = rng.uniform(0, 1.3, (2, 3, 4000))  # a floor and two walls, 1.3 m, voxelised, 1500 points
+    bump = 0.06 * np.sin(2.5 * u / 1.3 * np.pi) * np.cos(1.5 * v / 1.3 * np.pi)
+    faces = [np.stack([u[0], v[0], bump[0]], 1), np.stack([0.3 * bump[1], u[1], v[1]], 1),
+             np.stack([u[2], -0.3 * bump[2], v[2]], 1)]
+    cloud = voxel_downsample(np.concatenate(faces), 0.025)
+    cloud = cloud[np.sort(rng.permutation(len(cloud))[:1500])] + np.array([-0.5, -0.5, 1.5], np.float32)
     low = rng.random((12, 12, 3))
     import cv2
 

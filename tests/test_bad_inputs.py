@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -414,17 +415,17 @@ def test_api(case: Case, env, tiny_registrar):
             message = str(info.value)
             assert message.strip() and "\n" not in message.strip()
             if case.match:
-                assert __import__("re").search(case.match, message), message
+                assert re.search(case.match, message), message
             return
         reg, hw, min_inliers = _api(inp, env, tiny_registrar)
     check_registration(reg, hw, min_inliers)
     if case.expect == "fail":
         assert not reg.success
         if case.match:
-            assert __import__("re").search(case.match, reg.reason), reg.reason
+            assert re.search(case.match, reg.reason), reg.reason
     texts = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
     if case.warns:
-        assert any(__import__("re").search(case.warns, t) for t in texts), texts
+        assert any(re.search(case.warns, t) for t in texts), texts
 
 
 def _cli_args(inp: dict) -> list[str]:
@@ -454,8 +455,6 @@ def cli_shared_registrar(monkeypatch, env, tiny_registrar):
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_cli(case: Case, env, cli_shared_registrar):
-    import re
-
     from m23d.cli.app import app
 
     inp = _inputs(env, case)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from m23d.data.prepare import PrepareConfig, prepare, remove_tree
-from m23d.data.synth.writer import GENERATOR_VERSION, SynthConfig, synthesize
+from m23d.data.synth.writer import GENERATOR_VERSION, SynthConfig, to_jsonable, synthesize
 from m23d_infer.config import small_config
 from m23d_infer.dataset import atomic_write_bytes
 from m23d_infer.errors import DataError
@@ -102,7 +102,7 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
 
     info = {
         "name": recipe.name, "partial": max_scenes_per_split is not None,
-        "recipe": _jsonable(dataclasses.asdict(recipe)), "generator_version": GENERATOR_VERSION,
+        "recipe": to_jsonable(dataclasses.asdict(recipe)), "generator_version": GENERATOR_VERSION,
         "scenes": {sp: [s[1] for s in scenes if s[0] == sp] for sp in SPLITS},
         "pairs": report.pairs, "fragments": report.fragments, "images": report.images, "candidates": report.candidates,
         "overlap_histogram_candidates": report.overlap_histogram_candidates,
@@ -117,14 +117,6 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
     del synth_info
     atomic_write_bytes(info_path, (json.dumps(info, indent=1) + "\n").encode())
     return info
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
 
 
 if __name__ == "__main__":  # python -m m23d.data.benchmark OUT

@@ -169,7 +169,7 @@ def synthesize(out: str | Path, num_scenes: int, seed: int, cfg: SynthConfig = S
 
     info = {
         "generator": "m23d.data.synth", "generator_version": GENERATOR_VERSION, "seed": seed,
-        "numpy": np.__version__, "open3d": open3d.__version__, "config": _jsonable(dataclasses.asdict(cfg)), "scenes": [],
+        "numpy": np.__version__, "open3d": open3d.__version__, "config": to_jsonable(dataclasses.asdict(cfg)), "scenes": [],
     }
     total = num_scenes * cfg.sequences * cfg.frames_per_sequence
     with progress_bar(total=total, desc="render", unit="frame", enabled=progress) as bar:
@@ -180,11 +180,11 @@ def synthesize(out: str | Path, num_scenes: int, seed: int, cfg: SynthConfig = S
     return info
 
 
-def _jsonable(x):
+def to_jsonable(x):
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
+        return {k: to_jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [to_jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
         return x.tolist()
     return x

@@ -17,21 +17,27 @@ def eval_command(
     depth: bool = typer.Option(False, "--depth/--no-depth", help="Give the registrar the image's depth (default: no)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Data root (default: next to the metadata)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N pairs."),
+    every: int = typer.Option(1, "--every", help="Only every K-th pair (an even subsample of all scenes)."),
     threads: Optional[int] = typer.Option(None, "--threads", help="ONNX Runtime intra-op threads."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register every pair of a split and print IR / FMR / RR / RRE / RTE per scene and their mean."""
     from m23d_infer.dataset import check_files, metadata_root, read_metadata
+    from m23d_infer.errors import DataError
     from m23d_infer.evaluate import evaluate
 
     # check the split first: a missing file is reported before the model is loaded
     entries = read_metadata(metadata)
+    if every < 1:
+        raise DataError(f"--every must be >= 1, got {every}")
+    entries = entries[::every]
     check_files(entries[:limit] if limit is not None else entries, root if root is not None else metadata_root(metadata))
 
     from m23d_infer.registrar import Registrar
 
     registrar = Registrar(model=model, num_threads=threads)
-    report = evaluate(metadata, registrar, out_json=out, progress=not quiet, use_depth=depth, root=root, limit=limit)
+    report = evaluate(metadata, registrar, out_json=out, progress=not quiet, use_depth=depth, root=root, limit=limit,
+                      every=every)
     typer.echo(report.table())
     if out is not None:
         typer.echo(f"per-pair results in {out}")

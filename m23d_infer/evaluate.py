@@ -14,9 +14,9 @@ image's depth (used to mask image patches). The depth is always used by the
 metric (Inlier Ratio), never by a registrar that was not given it.
 
 Registration Recall uses the returned pose whatever ``success`` says (as
-published: RANSAC's pose is scored even when few inliers support it), except the
-Registrar's placeholder for "no pose found" -- ``success=False`` with exactly the
-identity -- which is a failure. (Fragments live in a camera frame near the image's
+published: RANSAC's pose is scored even when few inliers support it), except when the
+registrar found no pose at all (``Registration.pose_found`` False: its identity
+placeholder is not an estimate), which is a failure. (Fragments live in a camera frame near the image's
 camera, so an identity "estimate" would otherwise register some pairs.)
 """
 from __future__ import annotations
@@ -136,7 +136,8 @@ def _json_safe(x):
 
 def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_json: str | os.PathLike | None = None,
              progress: bool = True, use_depth: bool = False, root: str | os.PathLike | None = None,
-             metric_config: MetricConfig = MetricConfig(), limit: int | None = None) -> EvalReport:
+             metric_config: MetricConfig = MetricConfig(), limit: int | None = None,
+             every: int = 1) -> EvalReport:
     """Register every pair of a split and compute IR / FMR / RR / RRE / RTE.
 
     Args:
@@ -148,6 +149,8 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
         root: data root; default :func:`m23d_infer.dataset.metadata_root`.
         metric_config: metric thresholds.
         limit: evaluate only the first ``limit`` pairs (quick checks).
+        every: evaluate every ``every``-th pair of the split (an even subsample over all scenes),
+            applied before ``limit``.
 
     Raises:
         DataError: the metadata is invalid, or refers to a missing file (the first one is named;
@@ -155,6 +158,9 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
     """
     t0 = time.perf_counter()
     entries = read_metadata(metadata_path)
+    if every < 1:
+        raise DataError(f"every must be >= 1, got {every}")
+    entries = entries[::every]
     if limit is not None:
         entries = entries[: max(0, int(limit))]
     if not entries:
@@ -183,7 +189,7 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
                 success = None if success is None else bool(success)
                 reason = str(getattr(reg, "reason", "") or "")
                 timings = {str(k): float(v) for k, v in (getattr(reg, "timings", None) or {}).items()}
-                if success is False and T_est is not None and np.array_equal(T_est, np.eye(4)):
+                if not getattr(reg, "pose_found", True):
                     T_est = None  # the Registrar's "no pose found" placeholder is not an estimate
             m = pair_metrics(pixels, points, T_est, pair.T_cam_from_cloud, pair.cloud, pair.depth, pair.K, metric_config)
             results.append(PairResult(

@@ -213,6 +213,7 @@ class Registrar:
             inliers=inliers,
             success=success,
             reason="" if success else (reason or "pose rejected"),
+            pose_found=bool(pnp.success and np.isfinite(T).all()),
             confidence=self._confidence(inliers) if success else 0.0,
             inlier_coverage=coverage,
             timings=t,

@@ -20,6 +20,8 @@ class Registration:
         scores: (K,) fine matching scores in [0, 1].
         inliers: (K,) bool, RANSAC inliers of the final pose.
         success: True only when a pose passed the acceptance rule; see ``reason`` otherwise.
+        pose_found: RANSAC produced a pose (it may still have been rejected: ``success`` False);
+            when False, ``T_cam_from_cloud`` is the identity placeholder, not an estimate.
         reason: why registration failed ("" on success).
         confidence: in [0, 1], from the inlier support (higher = more trustworthy); 0 when
             ``success`` is False.
@@ -37,6 +39,7 @@ class Registration:
     inliers: np.ndarray
     success: bool
     reason: str = ""
+    pose_found: bool = False
     confidence: float = 0.0
     inlier_coverage: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
@@ -62,6 +65,7 @@ class Registration:
         return {
             "success": bool(self.success),
             "reason": self.reason,
+            "pose_found": bool(self.pose_found),
             "T_cam_from_cloud": np.asarray(self.T_cam_from_cloud, dtype=float).tolist(),
             "num_correspondences": self.num_correspondences,
             "num_inliers": self.num_inliers,

@@ -21,6 +21,7 @@ class _Reg:
     points: np.ndarray
     success: bool = True
     reason: str = ""
+    pose_found: bool = True
     timings: dict = field(default_factory=lambda: {"total": 0.001})
 
 
@@ -51,7 +52,7 @@ class StubRegistrar:
         T = p.T_cam_from_cloud
         pts = (X - T[:3, 3]) @ T[:3, :3]
         if self.mode == "identity-failure":  # the Registrar's "no pose found" placeholder
-            return _Reg(np.eye(4), pix, pts, success=False, reason="pnp failed")
+            return _Reg(np.eye(4), pix, pts, success=False, reason="pnp failed", pose_found=False)
         return _Reg(T @ self.delta, pix, pts)
 
 
@@ -131,3 +132,13 @@ def test_evaluate_with_the_real_registrar_runs(tiny_registrar, tmp_path):
         assert "total" in p.timings
     assert "Mean" in rep.table()
     assert json.loads((tmp_path / "r.json").read_text())["pairs"][0]["timings"]
+
+
+def test_evaluate_every_kth_pair(split):
+    from m23d_infer.errors import DataError
+
+    n = len(read_metadata(split))
+    report = evaluate(split, StubRegistrar(split), progress=False, every=2)
+    assert [p.index for p in report.pairs] == list(range((n + 1) // 2))
+    with pytest.raises(DataError, match="every must be >= 1"):
+        evaluate(split, StubRegistrar(split), progress=False, every=0)

@@ -47,29 +47,38 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _inputs(cfg, size, num_points, seed=0):
-    """An RGB image of ``size``, a cloud of ``num_points`` (already at the stage-0 voxel) and K."""
+def make_inputs(voxel: float, size, num_points: int, path: Path, seed: int = 0) -> Path:
+    """Write an RGB image of ``size``, a cloud of ``num_points`` (at the stage-0 voxel) and K to ``path``
+    (.npz), so that every worker runs on identical inputs (and the runtime worker imports no torch)."""
+    import cv2
+
     from m23d.models.example_inputs import synthetic_cloud
 
     h, w = size
     rng = np.random.default_rng(seed)
     small = rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8)
-    import cv2
-
     image = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
-    cloud = synthetic_cloud(num_points, cfg.points.voxel_size, seed)
+    cloud = synthetic_cloud(num_points, voxel, seed)
     f = 0.9 * w
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
-    return image, cloud, K
+    np.savez(path, image=image, cloud=cloud, K=K)
+    return path
+
+
+def _load_inputs(path: str):
+    data = np.load(path)
+    return data["image"], data["cloud"], data["K"]
 
 
 # ---------------------------------------------------------------- workers (subprocesses)
-def worker_runtime(model: str, size, num_points: int, threads: int, runs: int, warmup: int) -> dict:
+def worker_runtime(model: str, inputs: str, threads: int, runs: int, warmup: int) -> dict:
     """Stage timings of Registrar.register (no torch in this process) and peak RSS."""
     from m23d_infer import Registrar
+    from m23d_infer.registrar import DEFAULT_MAX_POINTS
 
-    reg = Registrar(model, num_threads=threads)
-    image, cloud, K = _inputs(reg.config, size, num_points)
+    image, cloud, K = _load_inputs(inputs)
+    # lift the default max_points cap so that the cloud is measured at the size asked for
+    reg = Registrar(model, num_threads=threads, max_points=max(DEFAULT_MAX_POINTS, len(cloud)))
     for _ in range(warmup):
         reg.register(image, cloud, K)
     timings = {s: [] for s in STAGES}
@@ -81,7 +90,7 @@ def worker_runtime(model: str, size, num_points: int, threads: int, runs: int, w
     return {"stages": {s: _stats(v) for s, v in timings.items()}, "peak_rss_mib": _peak_rss_mib()}
 
 
-def worker_compare(model: str, weights: str, size, num_points: int, threads: int, runs: int, warmup: int) -> dict:
+def worker_compare(model: str, weights: str, inputs: str, threads: int, runs: int, warmup: int) -> dict:
     """The exported graph (ORT) and the same weights in PyTorch eager on identical inputs."""
     import torch
 
@@ -94,7 +103,7 @@ def worker_compare(model: str, weights: str, size, num_points: int, threads: int
     torch.set_num_threads(threads)
     graph = MatcherGraph(model, num_threads=threads)
     cfg, limits = graph.info.config, graph.info.neighbor_limits
-    image, cloud, K = _inputs(cfg, size, num_points)
+    image, cloud, K = _load_inputs(inputs)
     prepared = prepare_image(image, K, cfg.image_size())
     pyramid = build_point_pyramid(voxel_downsample(cloud, cfg.points.voxel_size), cfg.points, limits)
     feeds = {"image": prepared.tensor, **pyramid.graph_inputs()}
@@ -204,14 +213,15 @@ def run_grid(args) -> dict:
                 model, weights = _export_random(cfg_name, size, cache)
             for n in args.points:
                 gflops = _flops(cfg, size, n)
+                inputs = make_inputs(cfg.points.voxel_size, size, n, cache / f"inputs_{size[0]}x{size[1]}_{n}.npz")
                 for t in args.threads:
                     case = {"config": cfg_name, "size": list(size), "points": n, "threads": t, "gflops": gflops}
                     print(f"[bench] {cfg_name} {size[0]}x{size[1]} {n} pts {t} thr ...", file=sys.stderr, flush=True)
-                    case["runtime"] = _run_worker("runtime", t, model=str(model), size=list(size), num_points=n,
+                    case["runtime"] = _run_worker("runtime", t, model=str(model), inputs=str(inputs),
                                                   runs=args.runs, warmup=args.warmup)
                     if weights is not None and not args.no_eager:
                         case["compare"] = _run_worker("compare", t, model=str(model), weights=str(weights),
-                                                      size=list(size), num_points=n, runs=args.runs, warmup=args.warmup)
+                                                      inputs=str(inputs), runs=args.runs, warmup=args.warmup)
                     g = case["runtime"]["stages"]["graph"]["median"]
                     case["graph_gflops_per_s"] = gflops / g
                     case["ceiling_fraction"] = case["graph_gflops_per_s"] / results["ceiling"][str(t)]["gflops_per_s"]
@@ -264,8 +274,6 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.worker:
         kw = json.loads(args.worker_args)
-        if "size" in kw:
-            kw["size"] = tuple(kw["size"])
         fn = {"runtime": worker_runtime, "compare": worker_compare, "ceiling": worker_ceiling}[args.worker]
         print(json.dumps(fn(threads=args.threads[0], **kw)))
         return

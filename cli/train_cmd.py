@@ -75,6 +75,7 @@ def train(
     summary = {
         "checkpoint": str(result.checkpoint),
         "steps": result.step,
+        "interrupted": result.interrupted,
         "epochs_completed": result.epoch,
         "seconds_per_step": result.seconds_per_step,
         "neighbor_limits": list(result.neighbor_limits),

@@ -236,3 +236,29 @@ def test_cli_train_and_one_line_error(toy, tmp_path):
                               "--no-progress"])
     assert bad.exit_code == 2
     assert "unknown config 'nope'" in bad.output and len(bad.output.strip().splitlines()) == 1
+
+
+def test_ctrl_c_stops_after_the_step_saves_and_resumes(toy, tmp_path, monkeypatch):
+    import signal
+
+    from m23d.models import load_checkpoint
+    from m23d.train import wrapper
+
+    real = wrapper.fine_matching_loss
+    calls = {"n": 0}
+
+    def interrupting(*args, **kwargs):  # Ctrl-C arrives in the middle of the 2nd step
+        calls["n"] += 1
+        if calls["n"] == 2:
+            signal.raise_signal(signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(wrapper, "fine_matching_loss", interrupting)
+    cfg = TrainConfig(epochs=2, mask_strategy="none", max_steps=4, **FAST)
+    res = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg)
+    assert res.interrupted and res.step == 2  # the interrupted step completed, no further step started
+    assert load_checkpoint(res.checkpoint).train_state["step"] == 2
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    monkeypatch.setattr(wrapper, "fine_matching_loss", real)
+    resumed = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg, resume=tmp_path / "run")
+    assert not resumed.interrupted and resumed.step == 4

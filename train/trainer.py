@@ -31,7 +31,10 @@ import json
 import os
 import random
 import shutil
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -70,6 +73,8 @@ class TrainResult:
         validation: one dict per validation pass (epoch, step, IR, FMR, RR, ...).
         neighbor_limits: the calibrated limits.
         seconds_per_step: mean wall time of the steps of this call (data loading included).
+        interrupted: the run was stopped by Ctrl-C / SIGTERM; ``checkpoint`` holds the state
+            after the last completed step (continue with ``resume``).
     """
 
     checkpoint: Path
@@ -79,6 +84,7 @@ class TrainResult:
     validation: list[dict] = field(default_factory=list)
     neighbor_limits: tuple[int, ...] = ()
     seconds_per_step: float = float("nan")
+    interrupted: bool = False
 
 
 def resolve_device(name: str) -> torch.device:
@@ -176,6 +182,28 @@ class _Progress:
     epoch: int = 0  # current epoch
     position: int = 0  # pairs of the current epoch done
     reward_baseline: float | None = None
+
+
+@contextmanager
+def _stop_requests():
+    """While active, Ctrl-C / SIGTERM only set a flag, checked between steps, so that an
+    interrupted run saves a consistent checkpoint (main thread only; elsewhere a no-op)."""
+    flag = {"stop": False}
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum, frame):
+        if flag["stop"]:  # a second Ctrl-C stops at once
+            raise KeyboardInterrupt
+        flag["stop"] = True
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
 
 
 def _save(
@@ -375,11 +403,18 @@ def train(
     def save(keep_step_file: bool = True) -> Path:
         return _save(out, model, limits, tcfg, opt, sched, prog, provenance, keep_step_file)
 
-    with progress_bar(total=total_steps, desc=f"train {cfg.name}", unit="step", enabled=tcfg.progress) as bar:
+    interrupted = False
+    with _stop_requests() as stop, progress_bar(
+        total=total_steps, desc=f"train {cfg.name}", unit="step", enabled=tcfg.progress
+    ) as bar:
         bar.update(min(prog.step, total_steps))
-        while prog.epoch < tcfg.epochs and prog.step < total_steps:
+        while prog.epoch < tcfg.epochs and prog.step < total_steps and not interrupted:
             order = _epoch_order(tcfg.seed, prog.epoch, len(train_ds))[:n]
             while prog.position < n and prog.step < total_steps:
+                if stop["stop"]:
+                    interrupted = True
+                    say(f"interrupted after step {prog.step}: saving; continue with --resume {out}")
+                    break
                 t0 = time.perf_counter()
                 index = int(order[prog.position])
                 sample = train_ds.load(index, prog.epoch).to(device)
@@ -437,4 +472,5 @@ def train(
         validation=validation,
         neighbor_limits=tuple(limits),
         seconds_per_step=float(np.mean(step_times)) if step_times else float("nan"),
+        interrupted=interrupted,
     )

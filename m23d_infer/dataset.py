@@ -30,6 +30,10 @@ from typing import Any, Iterable
 import numpy as np
 
 from m23d_infer.errors import DataError, InputFileError
+from m23d_infer.io.readers import read_cloud, read_depth, read_image, read_intrinsics, read_pose
+
+__all__ = ["read_metadata", "write_metadata", "load_pair", "check_files", "metadata_root", "Pair",
+           "read_color", "read_depth", "read_intrinsics", "read_pose", "read_cloud"]
 
 #: The keys every metadata entry has (2D3D-MATR format).
 METADATA_KEYS = ("scene_name", "image_file", "depth_file", "cloud_file", "overlap", "cloud_to_image")
@@ -37,8 +41,6 @@ METADATA_KEYS = ("scene_name", "image_file", "depth_file", "cloud_file", "overla
 INTRINSICS_FILE = "camera-intrinsics.txt"
 #: Depth PNG units per metre (millimetres).
 DEPTH_SCALE = 1000.0
-#: 7-Scenes stores 65535 where the Kinect had no depth.
-DEPTH_INVALID_RAW = 65535
 
 
 @dataclass
@@ -99,82 +101,14 @@ def atomic_save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
 
 
 # --------------------------------------------------------------------------- small readers
-def read_intrinsics(path: str | os.PathLike) -> np.ndarray:
-    """(3, 3) float64 K from a whitespace-separated text file (3x3, or fx fy cx cy)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"intrinsics file not found: {path}")
-    try:
-        vals = np.loadtxt(path, dtype=np.float64).reshape(-1)
-    except ValueError as exc:
-        raise InputFileError(f"cannot read intrinsics {path}: {exc}") from None
-    if vals.size == 9:
-        K = vals.reshape(3, 3)
-    elif vals.size == 4:
-        K = np.array([[vals[0], 0, vals[2]], [0, vals[1], vals[3]], [0, 0, 1.0]])
-    else:
-        raise InputFileError(f"intrinsics {path} must hold a 3x3 matrix or fx fy cx cy, found {vals.size} numbers")
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-        raise InputFileError(f"intrinsics {path} is not a pinhole matrix [[fx,s,cx],[0,fy,cy],[0,0,1]]: {K.tolist()}")
-    return K
-
-
-def read_pose(path: str | os.PathLike) -> np.ndarray:
-    """(4, 4) float64 matrix from a text file (7-Scenes ``frame-NNNNNN.pose.txt``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"pose file not found: {path}")
-    try:
-        T = np.loadtxt(path, dtype=np.float64)
-    except ValueError as exc:
-        raise InputFileError(f"cannot read pose {path}: {exc}") from None
-    if T.shape != (4, 4):
-        raise InputFileError(f"pose {path} must be a 4x4 matrix, got shape {T.shape}")
-    return T
-
-
 def read_color(path: str | os.PathLike) -> np.ndarray:
-    """(H, W, 3) uint8 RGB."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"image file not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputFileError(f"cannot decode image {path}")
-    return np.ascontiguousarray(img[..., ::-1])
-
-
-def read_depth(path: str | os.PathLike, scale: float = DEPTH_SCALE) -> np.ndarray:
-    """(H, W) float32 z-depth (m) from a 16-bit PNG (``scale`` units per metre); 0 (and 65535) = no depth."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"depth file not found: {path}")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise InputFileError(f"cannot decode depth image {path}")
-    if raw.ndim != 2 or raw.dtype != np.uint16:
-        raise InputFileError(f"depth image {path} must be single-channel 16-bit, got {raw.dtype} with shape {raw.shape}")
-    d = raw.astype(np.float32) / np.float32(scale)
-    d[raw == DEPTH_INVALID_RAW] = 0.0
-    return d
-
-
-def read_cloud_npy(path: str | os.PathLike) -> np.ndarray:
-    """(N, 3) float32 from a .npy file."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"cloud file not found: {path}")
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise InputFileError(f"cannot read cloud {path}: {exc}") from None
-    if arr.ndim != 2 or arr.shape[1] < 3:
-        raise InputFileError(f"cloud {path} must be an (N, 3) array, got shape {arr.shape}")
-    return np.ascontiguousarray(arr[:, :3], dtype=np.float32)
+    """(H, W, 3) uint8 RGB (grey is repeated, alpha dropped); other readers: ``m23d_infer.io.readers``."""
+    image = read_image(path)
+    if image.dtype != np.uint8:
+        raise InputFileError(f"colour image {path} must be 8-bit, got {image.dtype}")
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(image[:, :, :3])
 
 
 # --------------------------------------------------------------------------- metadata
@@ -297,11 +231,11 @@ def load_pair(entry: dict, root: str | os.PathLike, intrinsics_cache: dict | Non
         if intrinsics_cache is not None:
             intrinsics_cache[scene] = K
     image = read_color(root / entry["image_file"])
-    depth = read_depth(root / entry["depth_file"])
+    depth = read_depth(root / entry["depth_file"], DEPTH_SCALE)
     if depth.shape != image.shape[:2]:
         raise DataError(f"depth {entry['depth_file']} is {depth.shape[1]}x{depth.shape[0]} but the image "
                         f"{entry['image_file']} is {image.shape[1]}x{image.shape[0]}")
-    cloud = read_cloud_npy(root / entry["cloud_file"])
+    cloud = read_cloud(root / entry["cloud_file"])
     return Pair(
         image=image, depth=depth, cloud=cloud, K=K.copy(),
         T_cam_from_cloud=np.asarray(entry["cloud_to_image"], np.float64).copy(),

@@ -123,6 +123,8 @@ def read_depth(path, scale: float = 1000.0) -> np.ndarray:
         raw = raw[:, :, 0]
     if raw.ndim != 2:
         raise InputFileError(f"{p}: a depth map must have one channel, got shape {raw.shape}")
+    if raw.dtype == np.uint8:
+        raise InputFileError(f"{p}: an 8-bit depth map cannot hold depth; save it as 16-bit (e.g. millimetres) or float")
     if np.issubdtype(raw.dtype, np.integer):
         d = raw.astype(np.float32) / np.float32(scale)
         if raw.dtype == np.uint16:

@@ -105,8 +105,11 @@ class MatchingConfig:
     pnp_confidence: float = 0.99999
     pnp_method: str = "usac_magsac"  # see m23d_infer.postprocess.pnp
     min_correspondences: int = 4  # fewer -> registration fails
-    min_inliers: int = 12  # acceptance rule (see Registration.success)
-    min_inlier_ratio: float = 0.0  # acceptance rule: inliers / correspondences
+    # Acceptance rule (see Registration.success). PROVISIONAL, not yet calibrated on a model that
+    # registers: weak models gave wrong poses with 12-17 inliers (9-13 % of the correspondences),
+    # so both bounds sit above that. bench/calibrate_acceptance.py calibrates them (issue 7).
+    min_inliers: int = 30
+    min_inlier_ratio: float = 0.15  # inliers / correspondences
     min_inlier_coverage: float = 0.0  # acceptance rule: fraction of coverage_grid cells holding an inlier
     coverage_grid: int = 4  # inlier coverage counts the cells of a coverage_grid x coverage_grid image grid
 

@@ -102,7 +102,7 @@ class Registrar:
         if model is None:
             if not DEFAULT_MODEL_PATH.is_file():
                 raise ModelFormatError(
-                    f"no bundled model at {DEFAULT_MODEL_PATH}; pass model=PATH to an ONNX file from `m23d export`"
+                    f"no bundled model at {DEFAULT_MODEL_PATH}; pass model=PATH (CLI: --model PATH) to an ONNX file from `m23d export`"
                 )
             model = DEFAULT_MODEL_PATH
         if not _is_int(max_points) or max_points < MIN_MAX_POINTS:

@@ -142,3 +142,15 @@ def test_evaluate_every_kth_pair(split):
     assert [p.index for p in report.pairs] == list(range((n + 1) // 2))
     with pytest.raises(DataError, match="every must be >= 1"):
         evaluate(split, StubRegistrar(split), progress=False, every=0)
+
+
+def test_evaluate_end_to_end_with_a_real_registrar(tmp_path, tiny_registrar):
+    """The whole path: rendered split -> Registrar (random tiny model, ONNX Runtime) -> metrics table."""
+    recipe = BenchmarkRecipe(name="eval-e2e", scenes=(0, 0, 1), frames_per_sequence=50, height=160, width=160)
+    info = build_benchmark(tmp_path / "b", recipe, progress=False)
+    assert info["pairs"]["test"] >= 1
+    report = evaluate(tmp_path / "b" / "metadata" / "test.pkl", tiny_registrar, out_json=tmp_path / "r.json",
+                      progress=False)
+    assert len(report.pairs) == info["pairs"]["test"]
+    assert 0.0 <= report.mean.ir <= 1.0 and 0.0 <= report.mean.rr <= 1.0
+    assert "Registration Recall" in report.table() and json.loads((tmp_path / "r.json").read_text())["pairs"]

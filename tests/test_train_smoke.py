@@ -147,7 +147,7 @@ def test_bad_input_is_refused_before_training(toy, tmp_path):
         TrainConfig(mask_strategy="magic")
     base = TrainConfig(max_steps=1, mask_strategy="random", **FAST)
     train(toy, tmp_path / "r3", config="tiny", train_cfg=base)
-    with pytest.raises(ConfigError, match="config 'tiny', not 'small'"):
+    with pytest.raises(ConfigError, match="config 'tiny', which differs from the requested 'small' in image"):
         train(toy, tmp_path / "r3", config="small", train_cfg=base, resume=tmp_path / "r3")
     with pytest.raises(ConfigError, match="mask_strategy='random'"):
         train(toy, tmp_path / "r3", config="tiny", train_cfg=base.replace(mask_strategy="srlm"), resume=tmp_path / "r3")
@@ -262,3 +262,17 @@ def test_ctrl_c_stops_after_the_step_saves_and_resumes(toy, tmp_path, monkeypatc
     monkeypatch.setattr(wrapper, "fine_matching_loss", real)
     resumed = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg, resume=tmp_path / "run")
     assert not resumed.interrupted and resumed.step == 4
+
+
+def test_resume_accepts_changed_matching_thresholds(toy, tmp_path):
+    """Inference-time matching settings (e.g. a recalibrated acceptance rule) do not block a resume."""
+    import dataclasses
+
+    from m23d_infer.config import tiny_config
+
+    base = TrainConfig(max_steps=1, mask_strategy="none", **FAST)
+    train(toy, tmp_path / "run", config="tiny", train_cfg=base)
+    cfg = tiny_config()
+    cfg = cfg.replace(matching=dataclasses.replace(cfg.matching, min_inliers=cfg.matching.min_inliers + 7))
+    res = train(toy, tmp_path / "run", config=cfg, train_cfg=base.replace(max_steps=2), resume=tmp_path / "run")
+    assert res.step == 2

@@ -336,10 +336,13 @@ def train(
     ckpt = None
     if resume is not None:
         ckpt = load_checkpoint(_resume_path(resume))
-        if ckpt.config.to_dict() != cfg.to_dict():
+        saved, wanted = ckpt.config.to_dict(), cfg.to_dict()
+        # inference-time matching settings do not define the network: the requested ones apply
+        differ = sorted(k for k in saved if k != "matching" and saved[k] != wanted[k])
+        if differ:
             raise ConfigError(
-                f"cannot resume: the checkpoint was trained with config {ckpt.config.name!r}, not {cfg.name!r} "
-                "(pass the same --config)"
+                f"cannot resume: the checkpoint was trained with config {ckpt.config.name!r}, which differs from the "
+                f"requested {cfg.name!r} in {', '.join(differ)} (pass the same --config)"
             )
         ts = ckpt.train_state
         if not isinstance(ts, dict) or "train_config" not in ts or ts.get("version") != TRAIN_STATE_VERSION:

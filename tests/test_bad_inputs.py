@@ -40,6 +40,7 @@ from typing import Callable
 import cv2
 import numpy as np
 import pytest
+from foreign_onnx import write_identity_onnx
 
 from m23d_infer.errors import (
     ImageAspectError,
@@ -185,21 +186,6 @@ def two_million_points(side: float = 1.2, seed: int = 3) -> np.ndarray:
     return np.stack([x - side / 2, y - side / 2, z + 1.0], axis=1)
 
 
-def _onnx_identity(path: Path, metadata: dict | None = None) -> Path:
-    from onnx import TensorProto, helper
-
-    graph = helper.make_graph(
-        [helper.make_node("Identity", ["x"], ["y"])], "other",
-        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    for k, v in (metadata or {}).items():
-        model.metadata_props.add(key=k, value=v)
-    onnx.save(model, str(path))
-    return path
-
-
 def _model_meta(env: Env) -> dict:
     m = onnx.load(str(env.model), load_external_data=False)
     return {p.key: p.value for p in m.metadata_props}
@@ -220,7 +206,7 @@ def _model_with_meta(env: Env, name: str, **changes) -> dict:
 
 
 def _other_with_m23d_meta(env: Env) -> dict:
-    return {"model": _onnx_identity(env.new("other_m23d_meta.onnx"), _model_meta(env))}
+    return {"model": write_identity_onnx(env.new("other_m23d_meta.onnx"), _model_meta(env))}
 
 
 def _scaled(env: Env, s: float) -> np.ndarray:
@@ -336,7 +322,7 @@ CASES = [
          "not a loadable ONNX"),
     Case("model_truncated", lambda e: {"model": _truncate(e.model, e.new("cut.onnx"), 0.3)}, "error", ModelFormatError,
          "not a loadable ONNX"),
-    Case("model_other_onnx", lambda e: {"model": _onnx_identity(e.new("other.onnx"))}, "error", ModelFormatError,
+    Case("model_other_onnx", lambda e: {"model": write_identity_onnx(e.new("other.onnx"))}, "error", ModelFormatError,
          "without m23d metadata"),
     Case("model_other_onnx_with_m23d_metadata", _other_with_m23d_meta, "error", ModelFormatError, "graph inputs"),
     Case("model_unknown_format_version", lambda e: _model_with_meta(e, "v99.onnx", META_FORMAT="99"), "error",

@@ -4,25 +4,12 @@ import json
 import pytest
 
 onnx = pytest.importorskip("onnx")
-from onnx import TensorProto, helper
+from foreign_onnx import write_identity_onnx
 
 from m23d_infer import graph_io
 from m23d_infer.config import FORMAT_VERSION, tiny_config
 from m23d_infer.errors import InputFileError, ModelFormatError
 from m23d_infer.graph import MatcherGraph, parse_metadata
-
-
-def _identity_model(path, metadata=None):
-    node = helper.make_node("Identity", ["x"], ["y"])
-    graph = helper.make_graph(
-        [node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    for k, v in (metadata or {}).items():
-        model.metadata_props.add(key=k, value=v)
-    onnx.save(model, str(path))
-    return path
 
 
 def _good_meta(**over):
@@ -55,18 +42,18 @@ def test_corrupt_onnx_file(tmp_path):
 
 def test_onnx_file_of_another_model(tmp_path):
     with pytest.raises(ModelFormatError, match="without m23d metadata"):
-        MatcherGraph(_identity_model(tmp_path / "other.onnx"))
+        MatcherGraph(write_identity_onnx(tmp_path / "other.onnx"))
 
 
 def test_unknown_format_version(tmp_path):
-    p = _identity_model(tmp_path / "v99.onnx", _good_meta(**{graph_io.META_FORMAT: "99"}))
+    p = write_identity_onnx(tmp_path / "v99.onnx", _good_meta(**{graph_io.META_FORMAT: "99"}))
     with pytest.raises(ModelFormatError, match="format version 99"):
         MatcherGraph(p)
 
 
 def test_m23d_metadata_on_a_graph_with_other_inputs(tmp_path):
     with pytest.raises(ModelFormatError, match="graph inputs"):
-        MatcherGraph(_identity_model(tmp_path / "m.onnx", _good_meta()))
+        MatcherGraph(write_identity_onnx(tmp_path / "m.onnx", _good_meta()))
 
 
 @pytest.mark.parametrize(

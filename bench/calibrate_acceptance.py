@@ -306,6 +306,7 @@ def main(argv=None) -> int:
     ap.add_argument("--records", type=Path, help="write the per-pair records here (JSON)")
     ap.add_argument("--mismatched-per-pair", type=int, default=1)
     ap.add_argument("--limit", type=int, help="only the first N pairs of each split (quick checks)")
+    ap.add_argument("--every", type=int, default=1, help="only every K-th pair of each split (an even subsample)")
     ap.add_argument("--use-depth", action="store_true", help="pass the image's depth to the registrar")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
@@ -327,7 +328,8 @@ def main(argv=None) -> int:
         for split, path in (("val", args.val), ("test", args.test)):
             if path is None:
                 continue
-            entries = read_metadata(path)[: args.limit] if args.limit else read_metadata(path)
+            entries = read_metadata(path)[:: max(1, args.every)]
+            entries = entries[: args.limit] if args.limit else entries
             print(f"{split}: {len(entries)} pairs from {path}", flush=True)
             records += collect(entries, metadata_root(path), registrar, split, args.mismatched_per_pair,
                                args.use_depth, seed=args.seed)

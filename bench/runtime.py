@@ -3,7 +3,7 @@ weights and inputs, the graph's FLOPs and achieved GFLOP/s, the machine's matmul
 
     m23d bench                                                   # the full grid (slow: paper at 480x640)
     m23d bench --config small --size 240x320 --points 20000 --threads 2
-    m23d bench --model m23d_infer/assets/m23d_small.onnx           # a trained model
+    m23d bench --model m23d_infer/assets/m23d_lite.onnx           # a trained model
 
 Each case runs in fresh subprocesses so that peak memory is that case's alone: one process runs
 only the runtime (ORT, no torch) for the stage timings and peak RSS; a second runs the exported

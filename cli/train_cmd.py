@@ -25,7 +25,9 @@ def _parse_set(items: List[str]) -> dict:
 
 @user_errors
 def train(
-    config: str = typer.Option("small", "--config", "-c", help="Matcher preset: small | paper | tiny."),
+    config: str = typer.Option(
+        "lite", "--config", "-c", help="Matcher preset: lite (the bundled default) | small | paper | tiny."
+    ),
     data: Path = typer.Option(..., "--data", "-d", help="Metadata folder with train.pkl (and val.pkl), 2D3D-MATR format."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: logs, checkpoints (last.pt)."),
     epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs (default 40)."),

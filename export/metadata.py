@@ -53,7 +53,7 @@ def build_metadata(
         PREFIX + "radii_m": _floats(cfg.points.radii()),
         PREFIX + "kpconv_sigmas_m": _floats(cfg.points.sigmas()),
         PREFIX + "matching": json.dumps(_asdict(cfg.matching), sort_keys=True),
-        PREFIX + "training_data": str(provenance.get("training_data", "unknown")),
+        PREFIX + "training_data": str(provenance.get("training_data", provenance.get("train_data", "unknown"))),
         PREFIX + "inputs": ",".join(graph_io.input_names(cfg.points.num_stages)),
         PREFIX + "outputs": ",".join(graph_io.OUTPUT_NAMES),
     }

@@ -27,6 +27,7 @@ K_i). See :func:`relative_error` for the error measure.
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 import warnings
@@ -441,6 +442,10 @@ def export_checkpoint(
     ckpt = load_checkpoint(ckpt_path)
     provenance = dict(ckpt.provenance)
     provenance.setdefault("checkpoint", Path(ckpt_path).name)
+    if "validation" not in provenance:
+        last_val = _last_validation(Path(ckpt_path), provenance.get("steps"))
+        if last_val is not None:
+            provenance["validation"] = last_val
     return export_matcher(
         ckpt.matcher,
         ckpt.config,
@@ -454,3 +459,21 @@ def export_checkpoint(
         cases=cases,
         log=log,
     )
+
+
+def _last_validation(ckpt_path: Path, steps: Any) -> dict | None:
+    """The last row (at or before ``steps``) of the run's ``val_log.jsonl`` next to a run's ``last.pt``
+    (or one folder up, for ``checkpoints/step-*.pt``); None when there is none."""
+    for folder in (ckpt_path.parent, ckpt_path.parent.parent):
+        log = folder / "val_log.jsonl"
+        if log.is_file():
+            rows = []
+            for line in log.read_text().splitlines():
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(row, dict) and (steps is None or row.get("step", 0) <= int(steps)):
+                    rows.append(row)
+            return rows[-1] if rows else None
+    return None

@@ -214,18 +214,37 @@ def paper_config() -> MatcherConfig:
 
 def small_config() -> MatcherConfig:
     """A CPU-trainable size: 240x320 input, narrower widths, 4 transformer blocks."""
+    return _narrow("small", 240, 320, voxel_size=0.025, patches=PatchConfig(cell_px=20))
+
+
+def lite_config() -> MatcherConfig:
+    """The bundled default: `small`'s widths at 120x160 and a 5 cm voxel, sized so that it trains in
+    about two hours on a 2-core CPU (about 4x cheaper per step than `small`; see README "Default model")."""
+    return _narrow(
+        "lite", 120, 160, voxel_size=0.05,
+        # stride 1: the fine map keeps all 120x160 pixels (as many fine pixels as `small` at stride 2)
+        patches=PatchConfig(cell_px=10, pixel_stride=1, max_points_per_node=64),
+        # the PnP threshold is in model pixels: half of `small`'s 8 px at half its resolution
+        matching=MatchingConfig(pnp_reprojection_px=4.0),
+    )
+
+
+def _narrow(name: str, height: int, width: int, voxel_size: float, patches: PatchConfig, **kw: Any) -> MatcherConfig:
+    """The narrow widths shared by `small` and `lite` (4.2 M parameters), 4 transformer blocks."""
     return MatcherConfig(
-        name="small",
-        image_height=240,
-        image_width=320,
+        name=name,
+        image_height=height,
+        image_width=width,
         image=ImageBackboneConfig(stem_dim=32, stage_dims=(32, 64, 128), coarse_dim=128, fine_dim=64),
         points=PointBackboneConfig(
-            init_dim=32, stage_dims=(64, 128, 256, 512), decoder_dims=(256, 128, 64), fine_dim=64
+            voxel_size=voxel_size, init_dim=32, stage_dims=(64, 128, 256, 512), decoder_dims=(256, 128, 64),
+            fine_dim=64,
         ),
         transformer=TransformerConfig(
             d_model=128, num_heads=4, ffn_dim=256, blocks=("self", "cross", "self", "cross"), coarse_dim=128
         ),
-        patches=PatchConfig(cell_px=20),
+        patches=patches,
+        **kw,
     )
 
 
@@ -244,11 +263,11 @@ def tiny_config() -> MatcherConfig:
     )
 
 
-PRESETS = {"paper": paper_config, "small": small_config, "tiny": tiny_config}
+PRESETS = {"paper": paper_config, "small": small_config, "lite": lite_config, "tiny": tiny_config}
 
 
 def get_config(name: str) -> MatcherConfig:
-    """Return a preset by name ('paper', 'small', 'tiny')."""
+    """Return a preset by name ('paper', 'small', 'lite', 'tiny')."""
     try:
         return PRESETS[name]()
     except KeyError:

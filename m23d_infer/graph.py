@@ -14,7 +14,7 @@ from m23d_infer.config import FORMAT_VERSION, MatcherConfig
 from m23d_infer.errors import ConfigError, InputFileError, ModelFormatError
 
 #: Where the bundled default model lives inside the package.
-DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "m23d_small.onnx"
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "m23d_lite.onnx"
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from m23d.train.config import TrainConfig
+from m23d_infer.config import get_config
 from m23d.train.gt import CoarseGT, FineGT, ImageGeometry, PointGeometry
 from m23d.train.losses import coarse_matching_loss, feature_distances, fine_matching_loss, weighted_circle_loss
 
@@ -94,7 +95,7 @@ def _geometry(img_pts, img_uv, pcd_pts, pcd_uv):
 
 
 def test_fine_loss_by_hand():
-    cfg = TrainConfig()
+    cfg = TrainConfig().resolve(get_config("small"))  # radii 0.0375 m / 8 px, negatives 0.10 m / 12 px
     # pixel i <-> point i coincide; pixel/point 0 and 1 are 1 m and 50 px apart (negatives);
     # pixel/point 2 is 6 cm / 10 px from 0 (neither positive nor negative: ignored)
     img_pts = [[0, 0, 2], [1, 0, 2], [0.06, 0, 2]]

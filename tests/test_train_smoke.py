@@ -103,6 +103,13 @@ def test_every_strategy_trains_saves_and_exports_without_aux(toy, tmp_path):
         aux_keys = {np.sort(v.numpy().ravel()).tobytes() for v in aux.values() if v.numel() > 1 and v.unique().numel() > 1}
         assert not aux_keys & {k[1] for k in others}
         exported[strategy] = (total - in_params, others)
+        if strategy == "none":  # provenance: training data, steps, date, the validation the checkpoint saw
+            from m23d_infer.graph import read_model_info
+
+            prov = read_model_info(onnx_path).provenance
+            assert prov["steps"] == 2 and prov["train_pairs"] == 2 and prov["saved_at"].startswith("20")
+            assert prov["validation"] == val and prov["mask_strategy"] == "none"
+            assert read_model_info(onnx_path).metadata["m23d_training_data"].endswith("train.pkl")
     # whatever strategy trained it, the graph holds the same non-weight constants (folded from the
     # buffers: kernel points, ...), a few hundred elements at most
     reference = exported["none"]
@@ -275,4 +282,28 @@ def test_resume_accepts_changed_matching_thresholds(toy, tmp_path):
     cfg = tiny_config()
     cfg = cfg.replace(matching=dataclasses.replace(cfg.matching, min_inliers=cfg.matching.min_inliers + 7))
     res = train(toy, tmp_path / "run", config=cfg, train_cfg=base.replace(max_steps=2), resume=tmp_path / "run")
+    assert res.step == 2
+
+
+def test_gt_radii_follow_the_matcher_config():
+    """Unset GT radii come from the voxel size (m) and the fine-map stride (px); `small` keeps its published values."""
+    small = TrainConfig().resolve(get_config("small"))
+    assert (small.gt_radius_3d, small.gt_radius_2d) == pytest.approx((0.0375, 8.0))
+    assert (small.fine_negative_radius_3d, small.fine_negative_radius_2d) == pytest.approx((0.10, 12.0))
+    lite = TrainConfig().resolve(get_config("lite"))
+    assert (lite.gt_radius_3d, lite.gt_radius_2d) == pytest.approx((0.075, 4.0))
+    assert (lite.fine_negative_radius_3d, lite.fine_negative_radius_2d) == pytest.approx((0.20, 6.0))
+    assert lite.resolve(get_config("small")) == lite  # resolved values are kept (idempotent)
+    explicit = TrainConfig(gt_radius_2d=5.0).resolve(get_config("lite"))
+    assert explicit.gt_radius_2d == 5.0 and explicit.gt_radius_3d == pytest.approx(0.075)
+
+
+def test_checkpoint_stores_the_resolved_radii_and_resume_accepts_an_unresolved_request(toy, tmp_path):
+    from m23d_infer.config import tiny_config
+
+    base = TrainConfig(max_steps=1, mask_strategy="none", **FAST)
+    train(toy, tmp_path / "run", config="tiny", train_cfg=base)
+    saved = json.loads((tmp_path / "run" / "train_config.json").read_text())["train"]
+    assert saved["gt_radius_3d"] == pytest.approx(1.5 * tiny_config().points.voxel_size)
+    res = train(toy, tmp_path / "run", config="tiny", train_cfg=base.replace(max_steps=2), resume=tmp_path / "run")
     assert res.step == 2

@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from m23d_infer.config import MatcherConfig
 from m23d_infer.errors import ConfigError
 from m23d_infer.registrar import DEFAULT_MAX_POINTS
 
@@ -28,6 +29,15 @@ MASK_STRATEGIES = ("none", "random", "similarity", "rl", "srlm")
 
 #: ``rl_objective`` values (see ``m23d.train.srlm.policy_loss``).
 RL_OBJECTIVES = ("corrected", "paper")
+
+
+#: GT radii left at None -> factor x unit of the matcher config (``TrainConfig.resolve``).
+GT_RADII = {
+    "gt_radius_3d": (1.5, "voxel"),
+    "gt_radius_2d": (4.0, "stride"),
+    "fine_negative_radius_3d": (4.0, "voxel"),
+    "fine_negative_radius_2d": (6.0, "stride"),
+}
 
 
 @dataclass(frozen=True)
@@ -54,8 +64,10 @@ class TrainConfig:
     val_use_depth: bool = False  # validation masks image nodes by depth (False: RGB only, as m23d eval)
 
     # ---- ground truth (2D3D-MATR): a pixel and a point match when both hold ----
-    gt_radius_3d: float = 0.0375  # m, back-projected pixel vs. transformed point
-    gt_radius_2d: float = 8.0  # px, pixel vs. projected point
+    # None: derived from the matcher config by ``resolve`` (see GT_RADII); for `small` that is
+    # 0.0375 m / 8 px / 0.10 m / 12 px.
+    gt_radius_3d: float | None = None  # m, back-projected pixel vs. transformed point
+    gt_radius_2d: float | None = None  # px at the model resolution, pixel vs. projected point
 
     # ---- coarse circle loss over patch pairs ----
     coarse_positive_overlap: float = 0.3  # positive: min(img, pcd) overlap > this, weight sqrt(overlap)
@@ -68,8 +80,8 @@ class TrainConfig:
 
     # ---- fine circle loss over sampled GT pixel-point pairs (positives: the gt radii above) ----
     fine_max_pairs: int = 256
-    fine_negative_radius_3d: float = 0.10  # negative: 3-D distance > this OR 2-D distance > the next
-    fine_negative_radius_2d: float = 12.0
+    fine_negative_radius_3d: float | None = None  # negative: 3-D distance > this OR 2-D distance > the next
+    fine_negative_radius_2d: float | None = None
     fine_positive_margin: float = 0.1
     fine_negative_margin: float = 1.4
     fine_positive_optimal: float = 0.1
@@ -134,6 +146,19 @@ class TrainConfig:
             raise ConfigError(f"num_threads must be >= 1, got {self.num_threads}")
         if not 0.0 <= self.rl_baseline_momentum < 1.0:
             raise ConfigError(f"rl_baseline_momentum must be in [0, 1), got {self.rl_baseline_momentum}")
+
+    def resolve(self, matcher_cfg: MatcherConfig) -> "TrainConfig":
+        """This config with the GT radii left at None filled in from ``matcher_cfg`` (see ``GT_RADII``).
+
+        3-D radii scale with the stage-0 voxel size (m), 2-D radii with the fine-map stride (px at the
+        model resolution), so a preset of another size gets the same ground truth in voxels / fine pixels.
+        Idempotent; explicit values are kept.
+        """
+        unit = {"voxel": matcher_cfg.points.voxel_size, "stride": matcher_cfg.patches.pixel_stride}
+        changes = {
+            name: factor * unit[kind] for name, (factor, kind) in GT_RADII.items() if getattr(self, name) is None
+        }
+        return dataclasses.replace(self, **changes) if changes else self
 
     # ---- derived switches (one place decides what runs) ----
     @property

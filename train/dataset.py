@@ -149,7 +149,7 @@ class PairDataset(torch.utils.data.Dataset):
         if not self.entries:
             raise DataError(f"{self.metadata} holds no pairs; nothing to train or validate on")
         self.root = metadata_root(self.metadata)
-        self.mcfg, self.tcfg = matcher_cfg, train_cfg
+        self.mcfg, self.tcfg = matcher_cfg, train_cfg.resolve(matcher_cfg)
         self.neighbor_limits = None if neighbor_limits is None else tuple(int(k) for k in neighbor_limits)
         self.augment = bool(augment and train_cfg.augment)
         self.epoch = 0

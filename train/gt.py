@@ -150,13 +150,16 @@ def point_geometry(points0: np.ndarray, K: np.ndarray, T_cam_from_cloud: np.ndar
     )
 
 
-def _nearest_per_group(a: np.ndarray, group: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Indices of the pairs with the smallest ``dist`` in every (a, group) combination."""
-    order = np.lexsort((dist, group, a))
-    a_s, g_s = a[order], group[order]
-    first = np.ones(len(order), bool)
-    first[1:] = (a_s[1:] != a_s[:-1]) | (g_s[1:] != g_s[:-1])
-    return order[first]
+def _nearest_per_group(a: np.ndarray, group: np.ndarray, by_dist: np.ndarray) -> np.ndarray:
+    """Indices of the pairs with the smallest distance in every (a, group) combination.
+
+    ``by_dist`` is ``np.argsort(dist, kind="stable")`` (shared by all groupings of the same pairs);
+    ties go to the lower pair index. ``a`` >= 0; ``group`` >= -1. Returns indices sorted by (a, group).
+    """
+    span = int(group.max()) + 2 if len(group) else 1
+    key = a[by_dist].astype(np.int64) * span + (group[by_dist].astype(np.int64) + 1)
+    _, first = np.unique(key, return_index=True)  # first occurrence in distance order = nearest
+    return by_dist[first]
 
 
 @torch.no_grad()
@@ -223,8 +226,9 @@ def node_overlaps(
     ok2 = d2 < radius_2d
     patch_p = patch_of_point[pts]
 
+    by_dist = np.argsort(d3, kind="stable")
     # image side: per (pixel, point patch), the nearest point decides
-    sel = _nearest_per_group(pix, patch_p, d3)
+    sel = _nearest_per_group(pix, patch_p, by_dist)
     sel = sel[ok2[sel]]
     img_pix, img_patch = pix[sel], patch_p[sel]
 
@@ -242,7 +246,7 @@ def node_overlaps(
         key_i = inode[ok] * num_pcd_nodes + img_patch[ok]
         # point side: per (point, image node of this level), the nearest depth pixel decides
         inode_all = node_of_pixel[pix]
-        sel_p = _nearest_per_group(pts, inode_all, d3)
+        sel_p = _nearest_per_group(pts, inode_all, by_dist)
         sel_p = sel_p[ok2[sel_p] & (inode_all[sel_p] >= 0)]
         key_p = inode_all[sel_p] * num_pcd_nodes + patch_p[sel_p]
         ki, ci = np.unique(key_i, return_counts=True)

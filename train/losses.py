@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from m23d_infer.errors import ConfigError
 from m23d.train.config import TrainConfig
 from m23d.train.gt import CoarseGT, FineGT, ImageGeometry, PointGeometry
 
@@ -146,6 +147,8 @@ def fine_matching_loss(
         pairs: GT pairs (see ``sample_fine_pairs``).
         img, pcd: the pair's geometry (``m23d.train.gt``).
     """
+    if cfg.gt_radius_3d is None or cfg.fine_negative_radius_3d is None:
+        raise ConfigError("the fine loss needs resolved GT radii: pass TrainConfig.resolve(matcher_config)")
     if len(pairs) == 0:
         return img_fine.sum() * 0.0 + pcd_fine.sum() * 0.0
     dev = pcd_fine.device

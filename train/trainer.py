@@ -223,7 +223,10 @@ def _save(
         "rng": _rng_state(),
     }
     prov = dict(provenance)
-    prov.update({"steps": prog.step, "epochs_completed": prog.epoch, "mask_strategy": tcfg.mask_strategy})
+    prov.update({
+        "steps": prog.step, "epochs_completed": prog.epoch, "mask_strategy": tcfg.mask_strategy,
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    })
     last = out / LAST
     save_checkpoint(last, model.matcher, limits, provenance=prov, train_state=train_state)  # atomic
     if keep_step_file:
@@ -326,6 +329,8 @@ def train(
     import sys
 
     cfg = get_config(config) if isinstance(config, str) else config
+    if train_cfg is not None:
+        train_cfg = train_cfg.resolve(cfg)
     tcfg = train_cfg or TrainConfig()
     out = Path(out)
     train_pkl = find_split(data, "train")
@@ -348,6 +353,7 @@ def train(
         if not isinstance(ts, dict) or "train_config" not in ts or ts.get("version") != TRAIN_STATE_VERSION:
             raise ConfigError("cannot resume: the checkpoint holds no (compatible) training state; it can only be exported")
         tcfg = _merge_resumed(TrainConfig.from_dict(ts["train_config"]), train_cfg)
+    tcfg = tcfg.resolve(cfg)  # GT radii in this config's units (written into train_config.json and checkpoints)
     say = log or ((lambda m: print(m, file=sys.stderr)) if tcfg.progress else (lambda m: None))
 
     train_ds = PairDataset(train_pkl, cfg, tcfg, augment=True)
@@ -460,6 +466,7 @@ def train(
                         v = validate(model, val_ds, device, tcfg.val_use_depth, tcfg.seed)
                         v = {"epoch": prog.epoch, "step": prog.step, **v}
                         validation.append(v)
+                        provenance["validation"] = v  # the latest validation travels with the checkpoint
                         with open(val_log, "a") as f:
                             f.write(json.dumps(v) + "\n")
                         say(f"epoch {prog.epoch}: IR {v['IR']:.3f}  FMR {v['FMR']:.3f}  RR {v['RR']:.3f}")

@@ -71,10 +71,12 @@ def _load_inputs(path: str):
 
 
 # ---------------------------------------------------------------- workers (subprocesses)
-def worker_runtime(model: str, inputs: str, threads: int, runs: int, warmup: int) -> dict:
+def worker_runtime(model: str, inputs: str, threads: int, runs: int, warmup: int, spin: bool = True) -> dict:
     """Stage timings of Registrar.register (no torch in this process) and peak RSS."""
-    from m23d_infer import Registrar
+    from m23d_infer import Registrar, graph
     from m23d_infer.registrar import DEFAULT_MAX_POINTS
+
+    graph.ALLOW_SPINNING = bool(spin)
 
     image, cloud, K = _load_inputs(inputs)
     # lift the default max_points cap so that the cloud is measured at the size asked for
@@ -90,7 +92,8 @@ def worker_runtime(model: str, inputs: str, threads: int, runs: int, warmup: int
     return {"stages": {s: _stats(v) for s, v in timings.items()}, "peak_rss_mib": _peak_rss_mib()}
 
 
-def worker_compare(model: str, weights: str, inputs: str, threads: int, runs: int, warmup: int) -> dict:
+def worker_compare(model: str, weights: str, inputs: str, threads: int, runs: int, warmup: int,
+                   spin: bool = True) -> dict:
     """The exported graph (ORT) and the same weights in PyTorch eager on identical inputs."""
     import torch
 
@@ -101,7 +104,7 @@ def worker_compare(model: str, weights: str, inputs: str, threads: int, runs: in
     from m23d_infer.preprocess.image import prepare_image
 
     torch.set_num_threads(threads)
-    graph = MatcherGraph(model, num_threads=threads)
+    graph = MatcherGraph(model, num_threads=threads, allow_spinning=spin)
     cfg, limits = graph.info.config, graph.info.neighbor_limits
     image, cloud, K = _load_inputs(inputs)
     prepared = prepare_image(image, K, cfg.image_size())
@@ -214,14 +217,16 @@ def run_grid(args) -> dict:
             for n in args.points:
                 gflops = _flops(cfg, size, n)
                 inputs = make_inputs(cfg.points.voxel_size, size, n, cache / f"inputs_{size[0]}x{size[1]}_{n}.npz")
-                for t in args.threads:
-                    case = {"config": cfg_name, "size": list(size), "points": n, "threads": t, "gflops": gflops}
-                    print(f"[bench] {cfg_name} {size[0]}x{size[1]} {n} pts {t} thr ...", file=sys.stderr, flush=True)
+                for t, spin in [(t, spin == "on") for t in args.threads for spin in args.spin]:
+                    case = {"config": cfg_name, "size": list(size), "points": n, "threads": t, "spin": spin,
+                            "gflops": gflops}
+                    print(f"[bench] {cfg_name} {size[0]}x{size[1]} {n} pts {t} thr spin {spin} ...", file=sys.stderr,
+                          flush=True)
                     case["runtime"] = _run_worker("runtime", t, model=str(model), inputs=str(inputs),
-                                                  runs=args.runs, warmup=args.warmup)
+                                                  runs=args.runs, warmup=args.warmup, spin=spin)
                     if weights is not None and not args.no_eager:
                         case["compare"] = _run_worker("compare", t, model=str(model), weights=str(weights),
-                                                      inputs=str(inputs), runs=args.runs, warmup=args.warmup)
+                                                      inputs=str(inputs), runs=args.runs, warmup=args.warmup, spin=spin)
                     g = case["runtime"]["stages"]["graph"]["median"]
                     case["graph_gflops_per_s"] = gflops / g
                     case["ceiling_fraction"] = case["graph_gflops_per_s"] / results["ceiling"][str(t)]["gflops_per_s"]
@@ -233,13 +238,14 @@ def run_grid(args) -> dict:
 
 def format_table(results: dict) -> str:
     ms = lambda s: f"{1000 * s['median']:.0f}"  # noqa: E731
-    head = ["config", "size", "pts", "thr", *STAGES, "outside%", "GFLOP", "GFLOP/s", "%ceil", "eager/ort", "RSS MiB"]
+    head = ["config", "size", "pts", "thr", "spin", *STAGES, "outside%", "GFLOP", "GFLOP/s", "%ceil", "eager/ort", "RSS MiB"]
     rows = [head]
     for c in results["cases"]:
         st = c["runtime"]["stages"]
         outside = 1 - st["graph"]["median"] / st["total"]["median"]
         rows.append([
             c["config"], f"{c['size'][0]}x{c['size'][1]}", str(c["points"]), str(c["threads"]),
+            "on" if c.get("spin") else "off",
             *[ms(st[s]) for s in STAGES], f"{100 * outside:.0f}", f"{c['gflops']:.1f}",
             f"{c['graph_gflops_per_s']:.0f}", f"{100 * c['ceiling_fraction']:.0f}",
             f"{c['compare']['eager_over_ort']:.2f}" if "compare" in c else "-",
@@ -263,6 +269,8 @@ def main(argv=None) -> None:
     p.add_argument("--sizes", nargs="+", type=_size, default=[(240, 320), (480, 640)])
     p.add_argument("--points", nargs="+", type=int, default=[20000, 50000])
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    p.add_argument("--spin", nargs="+", choices=["off", "on"], default=["on"],
+                   help="ONNX Runtime intra-op thread spinning (m23d_infer.graph.ALLOW_SPINNING); both to compare")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--model", default=None, help="benchmark this ONNX model instead of random-initialised presets")

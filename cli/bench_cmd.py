@@ -16,6 +16,7 @@ def bench(
     points: List[int] = typer.Option([20000, 50000], "--points", help="Stage-0 point counts."),
     threads: List[int] = typer.Option([1, 2], "--threads", help="Thread counts."),
     runs: int = typer.Option(10, "--runs", help="Timed runs per case (after warm-up)."),
+    spin: List[str] = typer.Option(["on"], "--spin", help="ONNX Runtime thread spinning: off | on (both: compare)."),
     model: Optional[Path] = typer.Option(None, "--model", help="Benchmark this ONNX model instead."),
     no_eager: bool = typer.Option(False, "--no-eager", help="Skip the PyTorch eager comparison."),
     out: Path = typer.Option(Path("bench_results.json"), "--out", help="JSON results."),
@@ -24,7 +25,7 @@ def bench(
     from m23d.bench import runtime as bench_runtime
 
     argv = ["--configs", *configs, "--sizes", *sizes, "--points", *map(str, points), "--threads", *map(str, threads),
-            "--runs", str(runs), "--out", str(out)]
+            "--runs", str(runs), "--out", str(out), "--spin", *spin]
     if model is not None:
         argv += ["--model", str(model)]
     if no_eager:

@@ -51,6 +51,9 @@ def train(
     max_val_pairs: Optional[int] = typer.Option(None, "--max-val-pairs", help="Validate on at most this many pairs."),
     device: Optional[str] = typer.Option(None, "--device", help="auto (CUDA when available) | cpu | cuda | cuda:N."),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (1 is fastest on a busy CPU)."),
+    workers: Optional[int] = typer.Option(
+        None, "--workers", help="Processes preparing the next pairs during each step (default 0: none)."
+    ),
     set_: List[str] = typer.Option([], "--set", help="Any TrainConfig field as KEY=VALUE (JSON value); repeatable."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar with live losses."),
 ) -> None:
@@ -65,7 +68,7 @@ def train(
             "image_mae": image_mae, "point_mae": point_mae, "cross_modal": cross_modal, "lr": lr,
             "rl_warmup_epochs": rl_warmup_epochs, "imae_start_epoch": imae_start_epoch, "points_cap": points_cap,
             "checkpoint_every": checkpoint_every, "max_val_pairs": max_val_pairs, "epoch_pairs": epoch_pairs, "device": device,
-            "num_threads": threads,
+            "num_threads": threads, "num_workers": workers,
         }.items()
         if v is not None
     }

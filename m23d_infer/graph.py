@@ -78,13 +78,26 @@ def available_providers(requested: Sequence[str] | None = None) -> list[str]:
     return [p for p in preferred if p in have] or have
 
 
+#: ONNX Runtime's intra-op thread spinning (on, ORT's default). Measured with ``m23d bench --config small
+#: --size 240x320 --points 20000 --threads 1 --threads 2 --spin off --spin on`` (bench/results/spin_small.json):
+#: switching it off made the graph slower (258 vs 210 ms on 2 threads, 428 vs 397 ms on 1) and did not
+#: speed up the neighbour search that follows (82 vs 81 ms).
+ALLOW_SPINNING = True
+
+
 class MatcherGraph:
     """An ONNX Runtime session over an exported m23d matcher.
 
     Thread-safe: ONNX Runtime's ``InferenceSession.run`` may be called from several threads.
     """
 
-    def __init__(self, path: str | os.PathLike, providers: Sequence[str] | None = None, num_threads: int | None = None):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        providers: Sequence[str] | None = None,
+        num_threads: int | None = None,
+        allow_spinning: bool | None = None,
+    ):
         import onnxruntime as ort
 
         path = Path(path)
@@ -97,6 +110,9 @@ class MatcherGraph:
         # The arena keeps peak buffers alive between calls; without it memory returns to the OS (PLATFORM.md).
         options.enable_cpu_mem_arena = False
         options.log_severity_level = 3
+        # Spinning intra-op threads busy-wait between kernels (and briefly after a run); see ALLOW_SPINNING.
+        spin = ALLOW_SPINNING if allow_spinning is None else bool(allow_spinning)
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
         if num_threads is not None:
             if num_threads < 1:
                 raise ConfigError(f"num_threads must be >= 1, got {num_threads}")

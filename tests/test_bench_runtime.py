@@ -6,9 +6,11 @@ from m23d.bench.runtime import STAGES, format_table, run_grid
 
 def test_bench_grid_on_tiny(tmp_path):
     args = argparse.Namespace(configs=["tiny"], sizes=[(160, 160)], points=[1500], threads=[1], runs=2, warmup=0,
-                              model=None, no_eager=False, cache=str(tmp_path))
+                              model=None, no_eager=False, cache=str(tmp_path), spin=["off", "on"])
     results = run_grid(args)
-    (case,) = results["cases"]
+    off, on = results["cases"]
+    assert (off["spin"], on["spin"]) == (False, True)
+    case = off
     assert set(case["runtime"]["stages"]) == set(STAGES)
     assert case["gflops"] > 0 and case["compare"]["eager_over_ort"] > 0
     assert case["runtime"]["peak_rss_mib"] > 0 and results["ceiling"]["1"]["gflops_per_s"] > 0

@@ -67,3 +67,13 @@ def test_m23d_metadata_on_a_graph_with_other_inputs(tmp_path):
 def test_broken_metadata_values(tmp_path, over, match):
     with pytest.raises(ModelFormatError, match=match):
         parse_metadata(_good_meta(**over), tmp_path / "m.onnx")
+
+
+def test_thread_spinning_follows_the_default_and_can_be_switched(tiny_model_path):
+    from m23d_infer import graph
+
+    assert graph.ALLOW_SPINNING is True
+    for flag, value in ((None, "1"), (True, "1"), (False, "0")):
+        g = graph.MatcherGraph(tiny_model_path, num_threads=1, allow_spinning=flag)
+        entries = g.session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
+        assert entries == value

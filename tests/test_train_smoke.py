@@ -307,3 +307,30 @@ def test_checkpoint_stores_the_resolved_radii_and_resume_accepts_an_unresolved_r
     assert saved["gt_radius_3d"] == pytest.approx(1.5 * tiny_config().points.voxel_size)
     res = train(toy, tmp_path / "run", config="tiny", train_cfg=base.replace(max_steps=2), resume=tmp_path / "run")
     assert res.step == 2
+
+
+def test_loader_workers_give_the_same_run(toy, tmp_path):
+    """Pairs prepared in worker processes (--workers) train exactly as pairs loaded in the loop."""
+    logs = {}
+    for workers in (0, 1):
+        cfg = TrainConfig(epochs=2, mask_strategy="none", num_workers=workers, **FAST)
+        train(toy, tmp_path / f"w{workers}", config="tiny", train_cfg=cfg)
+        logs[workers] = [
+            {k: v for k, v in json.loads(line).items() if k != "seconds"}
+            for line in (tmp_path / f"w{workers}" / "train_log.jsonl").read_text().splitlines()
+        ]
+    assert len(logs[0]) == 4 and logs[0] == logs[1]
+    with pytest.raises(ConfigError):
+        TrainConfig(num_workers=-1)
+
+
+def test_every_epoch_draws_its_own_pairs(toy, tmp_path):
+    """With --epoch-pairs, epoch e trains on the first pairs of its own permutation (not epoch 0's again)."""
+    from m23d.train.trainer import _epoch_order
+
+    cfg = TrainConfig(epochs=6, epoch_pairs=1, mask_strategy="none", **FAST)
+    train(toy, tmp_path / "run", config="tiny", train_cfg=cfg)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == list(range(6))
+    expected = [int(_epoch_order(cfg.seed, e, 2)[0]) for e in range(6)]
+    assert [r["pair"] for r in rows] == expected and len(set(expected)) == 2

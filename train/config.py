@@ -123,6 +123,7 @@ class TrainConfig:
     keep_checkpoints: int = 3  # step checkpoints kept besides last.pt (0: keep all)
     device: str = "auto"  # "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
     num_threads: int | None = None  # torch CPU threads (None: torch's default); 1 is fastest on a busy CPU
+    num_workers: int = 0  # processes preparing the next pairs while the step runs (0: in the training loop)
     progress: bool = True  # progress bar with live losses on stderr
 
     def __post_init__(self) -> None:
@@ -142,6 +143,8 @@ class TrainConfig:
             raise ConfigError(f"points_cap must be >= 16 points, got {self.points_cap}")
         if self.k1 < 0 or self.k2 < 0 or self.mae_local_k < 1 or self.fine_max_pairs < 2:
             raise ConfigError("k1, k2 must be >= 0, mae_local_k >= 1 and fine_max_pairs >= 2")
+        if self.num_workers < 0:
+            raise ConfigError(f"num_workers must be >= 0, got {self.num_workers}")
         if self.num_threads is not None and self.num_threads < 1:
             raise ConfigError(f"num_threads must be >= 1, got {self.num_threads}")
         if not 0.0 <= self.rl_baseline_momentum < 1.0:

@@ -108,6 +108,40 @@ def _epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
     return np.random.default_rng([int(seed), int(epoch), 7]).permutation(n)
 
 
+class _OrderedPairs(torch.utils.data.Dataset):
+    """The pairs ``indices`` of one epoch, in order (what the workers of ``_epoch_samples`` load)."""
+
+    def __init__(self, ds: PairDataset, indices: np.ndarray, epoch: int):
+        self.ds, self.indices, self.epoch = ds, indices, int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int):
+        return self.ds.load(int(self.indices[i]), self.epoch)
+
+
+def _as_is(sample):
+    return sample
+
+
+def _one_thread_worker(_: int) -> None:
+    torch.set_num_threads(1)
+
+
+def _epoch_samples(ds: PairDataset, indices: np.ndarray, epoch: int, num_workers: int):
+    """Iterator over the samples of ``indices`` (in order). With workers, the next pairs are prepared in
+    other processes while a step runs; a sample depends only on (seed, epoch, index), so the result
+    is the same either way."""
+    if num_workers <= 0:
+        return (ds.load(int(i), epoch) for i in indices)
+    loader = torch.utils.data.DataLoader(
+        _OrderedPairs(ds, indices, epoch), batch_size=None, shuffle=False, num_workers=num_workers,
+        collate_fn=_as_is, worker_init_fn=_one_thread_worker, prefetch_factor=2,
+    )
+    return iter(loader)
+
+
 def _to_float_dict(d: dict[str, Any]) -> dict[str, float]:
     return {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in d.items()}
 
@@ -254,7 +288,8 @@ def _resume_path(resume: str | os.PathLike) -> Path:
 
 #: TrainConfig fields a resume may change (the rest must equal the checkpoint's).
 RESUME_OVERRIDABLE = (
-    "epochs", "max_steps", "checkpoint_every", "keep_checkpoints", "device", "num_threads", "progress", "max_val_pairs",
+    "epochs", "max_steps", "checkpoint_every", "keep_checkpoints", "device", "num_threads", "num_workers", "progress",
+    "max_val_pairs",
 )
 
 
@@ -419,6 +454,7 @@ def train(
         bar.update(min(prog.step, total_steps))
         while prog.epoch < tcfg.epochs and prog.step < total_steps and not interrupted:
             order = _epoch_order(tcfg.seed, prog.epoch, len(train_ds))[:n]
+            samples = _epoch_samples(train_ds, order[prog.position : n], prog.epoch, tcfg.num_workers)
             while prog.position < n and prog.step < total_steps:
                 if stop["stop"]:
                     interrupted = True
@@ -426,7 +462,9 @@ def train(
                     break
                 t0 = time.perf_counter()
                 index = int(order[prog.position])
-                sample = train_ds.load(index, prog.epoch).to(device)
+                sample = next(samples).to(device)
+                if sample.index != index:  # the loaders must follow the epoch order exactly
+                    raise RuntimeError(f"data order broken: expected pair {index}, got {sample.index}")
                 ctx = StepContext(prog.epoch, prog.step, _step_generator(tcfg.seed, prog.step), prog.reward_baseline)
                 result = model(sample, ctx)
                 bad = finite_terms(result.terms)
@@ -471,6 +509,7 @@ def train(
                             f.write(json.dumps(v) + "\n")
                         say(f"epoch {prog.epoch}: IR {v['IR']:.3f}  FMR {v['FMR']:.3f}  RR {v['RR']:.3f}")
                     save()
+                    break  # the next epoch draws its own pairs (outer loop)
                 elif prog.step % tcfg.checkpoint_every == 0:
                     save()
     final = save()

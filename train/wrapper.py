@@ -96,7 +96,6 @@ class M23DTrainModel(nn.Module):
         super().__init__()
         self.matcher = matcher
         self.cfg, self.tcfg = cfg, train_cfg.resolve(cfg)
-        train_cfg = self.tcfg
         t = cfg.transformer
         self.aux = nn.ModuleDict()
         if train_cfg.uses_mae and train_cfg.point_mae:

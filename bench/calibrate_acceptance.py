@@ -321,15 +321,14 @@ def main(argv=None) -> int:
     else:
         if args.model is None or args.val is None:
             ap.error("--model and --val are needed (or --from-records)")
-        from m23d_infer.dataset import metadata_root, read_metadata
+        from m23d_infer.dataset import metadata_root, read_metadata, subsample
 
         registrar = open_registrar(args.model, seed=args.seed, num_threads=args.threads)
         records = []
         for split, path in (("val", args.val), ("test", args.test)):
             if path is None:
                 continue
-            entries = read_metadata(path)[:: max(1, args.every)]
-            entries = entries[: args.limit] if args.limit else entries
+            entries = subsample(read_metadata(path), args.every, args.limit or None)
             print(f"{split}: {len(entries)} pairs from {path}", flush=True)
             records += collect(entries, metadata_root(path), registrar, split, args.mismatched_per_pair,
                                args.use_depth, seed=args.seed)

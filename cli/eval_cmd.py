@@ -22,16 +22,12 @@ def eval_command(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register every pair of a split and print IR / FMR / RR / RRE / RTE per scene and their mean."""
-    from m23d_infer.dataset import check_files, metadata_root, read_metadata
-    from m23d_infer.errors import DataError
+    from m23d_infer.dataset import check_files, metadata_root, read_metadata, subsample
     from m23d_infer.evaluate import evaluate
 
     # check the split first: a missing file is reported before the model is loaded
-    entries = read_metadata(metadata)
-    if every < 1:
-        raise DataError(f"--every must be >= 1, got {every}")
-    entries = entries[::every]
-    check_files(entries[:limit] if limit is not None else entries, root if root is not None else metadata_root(metadata))
+    entries = subsample(read_metadata(metadata), every, limit)
+    check_files(entries, root if root is not None else metadata_root(metadata))
 
     from m23d_infer.registrar import Registrar
 

@@ -173,6 +173,18 @@ def read_metadata(path: str | os.PathLike) -> list[dict]:
     return out
 
 
+def subsample(entries: list[dict], every: int = 1, limit: int | None = None) -> list[dict]:
+    """Every ``every``-th entry (an even subsample over all scenes), then at most the first ``limit``.
+
+    Raises:
+        DataError: ``every`` < 1.
+    """
+    if every < 1:
+        raise DataError(f"every must be >= 1, got {every}")
+    entries = entries[::every]
+    return entries if limit is None else entries[: max(0, int(limit))]
+
+
 def write_metadata(path: str | os.PathLike, entries: Iterable[dict]) -> None:
     """Write a split's metadata pickle atomically (entries as :func:`read_metadata` returns them)."""
     rows = []

@@ -31,7 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from m23d_infer.dataset import atomic_write_bytes, check_files, load_pair, metadata_root, read_metadata
+from m23d_infer.dataset import atomic_write_bytes, check_files, load_pair, metadata_root, read_metadata, subsample
 from m23d_infer.errors import DataError, M23DError
 from m23d_infer.metrics import MetricConfig, PairMetrics, SummaryRow, aggregate, pair_metrics
 from m23d_infer.progress import progress_bar
@@ -157,12 +157,7 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
             all files are checked before the first registration).
     """
     t0 = time.perf_counter()
-    entries = read_metadata(metadata_path)
-    if every < 1:
-        raise DataError(f"every must be >= 1, got {every}")
-    entries = entries[::every]
-    if limit is not None:
-        entries = entries[: max(0, int(limit))]
+    entries = subsample(read_metadata(metadata_path), every, limit)
     if not entries:
         raise DataError(f"{metadata_path} holds no pairs")
     root = Path(root) if root is not None else metadata_root(metadata_path)

@@ -364,9 +364,10 @@ def train(
     import sys
 
     cfg = get_config(config) if isinstance(config, str) else config
+    # GT radii in this config's units, before a resume compares them (written into train_config.json and checkpoints)
     if train_cfg is not None:
         train_cfg = train_cfg.resolve(cfg)
-    tcfg = train_cfg or TrainConfig()
+    tcfg = train_cfg or TrainConfig().resolve(cfg)
     out = Path(out)
     train_pkl = find_split(data, "train")
     if train_pkl is None:
@@ -388,7 +389,6 @@ def train(
         if not isinstance(ts, dict) or "train_config" not in ts or ts.get("version") != TRAIN_STATE_VERSION:
             raise ConfigError("cannot resume: the checkpoint holds no (compatible) training state; it can only be exported")
         tcfg = _merge_resumed(TrainConfig.from_dict(ts["train_config"]), train_cfg)
-    tcfg = tcfg.resolve(cfg)  # GT radii in this config's units (written into train_config.json and checkpoints)
     say = log or ((lambda m: print(m, file=sys.stderr)) if tcfg.progress else (lambda m: None))
 
     train_ds = PairDataset(train_pkl, cfg, tcfg, augment=True)

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from m23d.bench.report import write_results
+
 HERE = Path(__file__).resolve().parent
 STAGES = ("image", "voxel", "pyramid", "partition", "graph", "coarse", "fine", "pnp", "total")
 
@@ -286,10 +288,7 @@ def main(argv=None) -> None:
         print(json.dumps(fn(threads=args.threads[0], **kw)))
         return
     results = run_grid(args)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=2))
-    print(format_table(results))
-    print(f"\nwrote {args.out}")
+    write_results(results, args.out, format_table(results))
 
 
 if __name__ == "__main__":

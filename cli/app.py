@@ -1,4 +1,4 @@
-"""The `m23d` command line: register, info, export, train, eval, data, bench."""
+"""The `m23d` command line: register, info, export, quantize, train, eval, data, bench."""
 from __future__ import annotations
 
 import json
@@ -108,10 +108,11 @@ def _register_area_commands() -> None:
     from m23d.cli.bench_cmd import bench
     from m23d.cli.data_cmds import data_app
     from m23d.cli.eval_cmd import eval_command
-    from m23d.cli.export_cmd import export
+    from m23d.cli.export_cmd import export, quantize
     from m23d.cli.train_cmd import train
 
     app.command(name="export")(export)
+    app.command(name="quantize")(quantize)
     app.command(name="train")(train)
     app.command(name="eval")(eval_command)
     app.command(name="bench")(bench)

@@ -10,6 +10,8 @@ from typing import Optional
 
 import typer
 
+from m23d.cli.common import user_errors
+
 
 def export(
     ckpt: Path = typer.Argument(..., help="Checkpoint written by training (m23d.models.save_checkpoint)."),
@@ -39,3 +41,15 @@ def export(
         typer.echo(f"error: {first}", err=True)
         raise typer.Exit(2) from None
     typer.echo(report.table())
+
+
+@user_errors
+def quantize(
+    model: Path = typer.Argument(..., help="An fp32 m23d ONNX model (written by `m23d export`)."),
+    output: Path = typer.Option(..., "-o", "--output", help="int8 ONNX file to write."),
+    ops: str = typer.Option("matmul", "--ops", help="Operators with int8 weights: 'matmul' (MatMul, Gemm) or 'all' (+ Conv)."),
+) -> None:
+    """Write an int8 (ONNX Runtime dynamic quantisation) copy of a model; see README "Precision modes"."""
+    from m23d.export.quantize import quantize_model
+
+    typer.echo(quantize_model(model, output, ops=ops).summary())

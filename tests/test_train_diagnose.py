@@ -1,0 +1,43 @@
+"""m23d.train.diagnose on a tiny checkpoint and the toy split: every diagnostic is reported and in range."""
+import math
+
+import pytest
+import torch
+
+from m23d.models import build_matcher, save_checkpoint
+from m23d.models.example_inputs import default_neighbor_limits
+from m23d.train.diagnose import diagnose, format_report, main
+from m23d.train.toy_data import write_box_room_split
+from m23d_infer.config import tiny_config
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    folder = tmp_path_factory.mktemp("diag")
+    ckpt = save_checkpoint(folder / "tiny.pt", build_matcher(cfg), default_neighbor_limits(cfg.points))
+    meta = write_box_room_split(folder / "toy", num_train=1, num_val=2, num_points=1500, seed=0)
+    return ckpt, meta
+
+
+def test_diagnose_reports_every_quantity_in_range(tiny_checkpoint):
+    ckpt, meta = tiny_checkpoint
+    report = diagnose(ckpt, meta / "val.pkl", pairs=2, window=3, progress=False)
+    m = report["mean"]
+    assert report["pairs"] == 2 and len(report["per_pair"]) == 2
+    for key in ("coarse_precision", "coarse_top1", "coarse_top1_chance", "fine_ir_in_oracle", "fine_ir_random_pick",
+                "local_top1", "local_chance"):
+        assert key in m and (math.isnan(m[key]) or 0.0 <= m[key] <= 1.0), key
+    for key in ("cos_img_img", "cos_pcd_pcd", "cos_gt_pairs", "cos_random_pairs"):
+        assert -1.0 <= m[key] <= 1.0
+    assert m["window_cos_range"] >= 0.0
+    assert "coarse: precision" in format_report(report)
+
+
+def test_diagnose_cli_finds_the_split(tiny_checkpoint, tmp_path, capsys):
+    ckpt, meta = tiny_checkpoint
+    main([str(ckpt), "--data", str(meta.parent), "--pairs", "1", "--out", str(tmp_path / "d.json")])
+    assert "fine locality" in capsys.readouterr().out and (tmp_path / "d.json").is_file()
+    with pytest.raises(SystemExit):
+        main([str(ckpt), "--data", str(meta), "--split", "nosuch"])

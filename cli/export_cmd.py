@@ -47,9 +47,12 @@ def export(
 def quantize(
     model: Path = typer.Argument(..., help="An fp32 m23d ONNX model (written by `m23d export`)."),
     output: Path = typer.Option(..., "-o", "--output", help="int8 ONNX file to write."),
-    ops: str = typer.Option("matmul", "--ops", help="Operators with int8 weights: 'matmul' (MatMul, Gemm) or 'all' (+ Conv)."),
+    ops: Optional[str] = typer.Option(
+        None, "--ops", help="Operators with int8 weights: 'matmul' (MatMul, Gemm; the default) or 'all' (+ Conv).",
+        show_default=False,
+    ),
 ) -> None:
     """Write an int8 (ONNX Runtime dynamic quantisation) copy of a model; see README "Precision modes"."""
-    from m23d.export.quantize import quantize_model
+    from m23d.export.quantize import DEFAULT_OPS, quantize_model
 
-    typer.echo(quantize_model(model, output, ops=ops).summary())
+    typer.echo(quantize_model(model, output, ops=ops or DEFAULT_OPS).summary())

@@ -105,11 +105,13 @@ class MatchingConfig:
     pnp_confidence: float = 0.99999
     pnp_method: str = "usac_magsac"  # see m23d_infer.postprocess.pnp
     min_correspondences: int = 4  # fewer -> registration fails
-    # Acceptance rule (see Registration.success). PROVISIONAL, not yet calibrated on a model that
-    # registers: weak models gave wrong poses with 12-17 inliers (9-13 % of the correspondences),
-    # so both bounds sit above that. bench/calibrate_acceptance.py calibrates them (issue 7).
+    # Acceptance rule (see Registration.success), from bench/calibrate_acceptance.py on synth-v1 val
+    # (every 6th pair) with the 12k-step `lite` srlm model: mismatched pairs (image of one scene, cloud
+    # of another) reached inlier ratios up to 0.267 and 48 inliers, so the ratio bound is 0.3 (0 % of
+    # the mismatched val and test pairs accepted); the inlier floor stays, since a ratio alone would
+    # accept 4 of 4 inliers. That model registers almost nothing, so recalibrate with a better one.
     min_inliers: int = 30
-    min_inlier_ratio: float = 0.15  # inliers / correspondences
+    min_inlier_ratio: float = 0.3  # inliers / correspondences
     min_inlier_coverage: float = 0.0  # acceptance rule: fraction of coverage_grid cells holding an inlier
     coverage_grid: int = 4  # inlier coverage counts the cells of a coverage_grid x coverage_grid image grid
 

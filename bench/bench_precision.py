@@ -1,14 +1,14 @@
 """Precision modes: does int8 (ONNX Runtime dynamic quantisation) pay for an m23d model?
 
-    python -m m23d.bench.bench_precision --model m23d_infer/assets/m23d_lite.onnx \\
-        --val datasets/synth-v1/metadata/val.pkl --every 6 --threads 1 2 --out bench/results/precision.json
+    python -m m23d.bench.bench_precision --model srlm.onnx --val datasets/synth-v1/metadata/val.pkl --every 10 \\
+        --threads 1 2 --out bench/results/precision_lite.json
 
 For the fp32 model and each int8 variant (``m23d.export.quantize.OP_SETS``): the graph's and
 ``register()``'s median time at the model's native size with 20 k points (fresh subprocess per
 case, as ``m23d bench``), the file size, and IR / FMR / RR / RRE / RTE on the val subsample with
-the change against fp32. A mode pays when its graph is >= 1.1x faster and keeps RR within 1 point (issue 6);
-the table says so per variant. Without a GPU, fp16 is not measured (ONNX Runtime's CPU provider
-runs fp16 graphs no faster than fp32).
+the change against fp32. A mode pays when its graph is >= 1.1x faster (at the first
+``--threads`` value) and keeps RR within 1 point (issue 6); the table says so per variant.
+Without a GPU, fp16 is not measured (ONNX Runtime's CPU provider runs fp16 graphs no faster).
 """
 from __future__ import annotations
 

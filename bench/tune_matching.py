@@ -42,7 +42,7 @@ def parse_settings(items: list[str]) -> dict[str, list]:
     """``["coarse_topk=2,3", ...]`` -> {"coarse_topk": [2, 3], ...}, typed like the MatchingConfig field."""
     from m23d_infer.config import MatchingConfig
 
-    fields = {f.name: f.type for f in dataclasses.fields(MatchingConfig)}
+    fields = {f.name for f in dataclasses.fields(MatchingConfig)}
     defaults = MatchingConfig()
     grid = {}
     for item in items:

@@ -27,25 +27,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from m23d_infer.metrics import MetricConfig
+from m23d_infer.metrics import MetricConfig, inlier_ratio
 from m23d_infer.postprocess.matching import CoarseMatches, coarse_match, fine_match
 
 __all__ = ["diagnose", "main"]
 
 
-def _fine_ir(sample, fine, threshold: float) -> tuple[float, int]:
-    """IR of fine matches (model-resolution pixels, stage-0 points) against the sample's depth and pose."""
+def _fine_ir(sample, fine, threshold: float) -> float:
+    """The published IR (``m23d_infer.metrics.inlier_ratio``) of fine matches; NaN without matches."""
     if len(fine) == 0:
-        return float("nan"), 0
-    geom = sample.img_geom
-    hs, ws = geom.fine_shape
-    s = geom.stride
-    x = np.clip(np.round(fine.pixels[:, 0] / s).astype(int), 0, ws - 1)
-    y = np.clip(np.round(fine.pixels[:, 1] / s).astype(int), 0, hs - 1)
-    flat = y * ws + x
-    err = np.linalg.norm(geom.points.numpy()[flat] - sample.pcd_geom.points_cam.numpy()[fine.point_indices], axis=1)
-    ok = geom.valid.numpy()[flat] & (err < threshold)
-    return float(ok.mean()), len(fine)
+        return float("nan")
+    points = sample.pyramid.points[0][fine.point_indices]
+    return inlier_ratio(fine.pixels, points, sample.depth, sample.K, sample.T_cam_from_cloud, threshold)
 
 
 def _subset(c: CoarseMatches, keep: np.ndarray) -> CoarseMatches:
@@ -151,14 +144,14 @@ def diagnose(checkpoint: str | Path, metadata: str | Path, pairs: int = 20, wind
         mats = [imf.numpy()[0], pf.numpy()]
         if true_pair.any():
             row["fine_ir_in_true_matches"] = _fine_ir(s, fine_match(*mats, _subset(c, true_pair), s.image_patches,
-                                                                   s.point_patches, cfg.matching), thr)[0]
+                                                                   s.point_patches, cfg.matching), thr)
         overlap = torch.minimum(g.img_overlaps, g.pcd_overlaps).numpy()
         sel = overlap > tcfg.coarse_positive_overlap
         if sel.any():
             oracle = CoarseMatches(g.img_nodes.numpy()[sel], g.pcd_nodes.numpy()[sel], overlap[sel].astype(np.float64),
                                    1.0 - overlap[sel].astype(np.float64))
             row["fine_ir_in_oracle"] = _fine_ir(s, fine_match(*mats, oracle, s.image_patches, s.point_patches,
-                                                              cfg.matching), thr)[0]
+                                                              cfg.matching), thr)
             row["fine_ir_random_pick"] = _random_pick_ir(s, oracle, rng, thr)
         row.update(_locality(s, imf, pf, window, thr, rng))
         d = imf.shape[1]

@@ -71,17 +71,24 @@ def prepare_cmd(
 @user_errors
 def synth_v1(
     out: Path = typer.Argument(..., help="Output folder of the benchmark."),
+    recipe: str = typer.Option("synth-v1", "--recipe",
+                               help="synth-v1 (40/5/10 scenes) | synth-v1w (120/5/10: the same val/test, 3x the train scenes)."),
+    reuse: Optional[Path] = typer.Option(None, "--reuse",
+                                         help="A complete build (e.g. synth-v1) whose scenes this recipe shares: linked, not rendered."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Keep the raw rendered frames (OUT/raw)."),
     max_scenes_per_split: Optional[int] = typer.Option(None, "--max-scenes-per-split",
                                                        help="Partial build for timing (not the benchmark)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Rebuild into a folder that holds a build."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
-    """Rebuild the fixed-seed synth-v1 benchmark (40/5/10 scenes, 240x320) into OUT."""
-    from m23d.data.benchmark import build_benchmark
+    """Rebuild the fixed-seed synth-v1 benchmark (40/5/10 scenes, 240x320; --recipe synth-v1w: 120 train scenes) into OUT."""
+    from m23d.data.benchmark import RECIPES, build_benchmark
+    from m23d_infer.errors import ConfigError
 
-    info = build_benchmark(out, keep_raw=keep_raw, progress=not quiet, max_scenes_per_split=max_scenes_per_split,
-                           overwrite=overwrite)
+    if recipe not in RECIPES:
+        raise ConfigError(f"unknown recipe {recipe!r}; choose one of {sorted(RECIPES)}")
+    info = build_benchmark(out, RECIPES[recipe], keep_raw=keep_raw, progress=not quiet,
+                           max_scenes_per_split=max_scenes_per_split, overwrite=overwrite, reuse=reuse)
     pairs = ", ".join(f"{k} {v}" for k, v in info["pairs"].items())
     typer.echo(f"{info['name']}{' (partial)' if info['partial'] else ''}: pairs {pairs}; "
                f"{info['bytes'] / 1e6:.0f} MB; {info['seconds']['total']:.0f} s")

@@ -36,6 +36,11 @@ def train(
         None, "--mask-strategy", help="Table V: none (2D3D-MATR baseline) | random | similarity | rl | srlm (default)."
     ),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue from a checkpoint or run folder (its last.pt)."),
+    init_from: Optional[Path] = typer.Option(
+        None, "--init-from",
+        help="Start a new run from the weights of a checkpoint or run folder (fine-tuning: its settings are the "
+             "defaults, any may change; fresh optimiser, schedule and step count).",
+    ),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of weights, data order, augmentation, masks."),
     image_mae: Optional[bool] = typer.Option(None, "--image-mae/--no-image-mae", help="Table IV: the image MAE."),
     point_mae: Optional[bool] = typer.Option(None, "--point-mae/--no-point-mae", help="Table IV: the point MAE."),
@@ -74,9 +79,10 @@ def train(
     }
     changes.update(_parse_set(set_))
     changes["progress"] = progress
-    base = resumed_train_config(resume) if resume is not None else TrainConfig()
+    start = resume if resume is not None else init_from
+    base = resumed_train_config(start) if start is not None else TrainConfig()
     train_cfg = base.replace(**changes)
-    result = run(data, out, config=config, train_cfg=train_cfg, resume=resume)
+    result = run(data, out, config=config, train_cfg=train_cfg, resume=resume, init_from=init_from)
     summary = {
         "checkpoint": str(result.checkpoint),
         "steps": result.step,

@@ -3,6 +3,7 @@
 One command rebuilds it from nothing but the repository::
 
     m23d data synth-v1 data/synth-v1          # or: python -m m23d.data.benchmark data/synth-v1
+    m23d data synth-v1 data/synth-v1w --recipe synth-v1w --reuse data/synth-v1   # 120 train scenes
 
 Recipe: scenes split train / val / test *by scene* (40 / 5 / 10), one hand-held
 sequence of 300 frames per scene rendered at the ``small`` matcher config's image
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -28,10 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from m23d.data.prepare import PrepareConfig, prepare, remove_tree
+from m23d.data.prepare import PrepareConfig, PrepareReport, prepare, remove_tree
 from m23d.data.synth.writer import GENERATOR_VERSION, SynthConfig, to_jsonable, synthesize
 from m23d_infer.config import small_config
-from m23d_infer.dataset import atomic_write_bytes
+from m23d_infer.dataset import atomic_write_bytes, read_metadata, write_metadata
 from m23d_infer.errors import DataError
 
 _SMALL = small_config()
@@ -70,16 +72,67 @@ class BenchmarkRecipe:
 
 
 SYNTH_V1 = BenchmarkRecipe()
+#: synth-v1 with 3x the training scenes: the same seeds, so its first 40 train scenes and its whole
+#: val and test splits are synth-v1's (``build_benchmark(..., reuse=<a synth-v1 build>)`` copies them).
+#: The lite runs overfit synth-v1's 40 training scenes (README "Default model"); this is the remedy.
+SYNTH_V1W = BenchmarkRecipe(name="synth-v1w", scenes=(120, 5, 10))
+RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W)}
+
+
+def _reusable_scenes(reuse: Path, recipe: BenchmarkRecipe, scenes: list[tuple[str, str, int]]) -> tuple[dict, set[str]]:
+    """(the reused build's info, names of ``scenes`` it holds with the same seed and split).
+
+    Raises DataError when ``reuse`` is no complete build, or was built with other rendering or
+    pairing settings (then none of its scenes equals this recipe's).
+    """
+    infos = sorted(reuse.glob("*.json"))
+    infos = [json.loads(f.read_text()) for f in infos]
+    infos = [i for i in infos if isinstance(i, dict) and "scene_seeds" in i and "recipe" in i]
+    if len(infos) != 1:
+        raise DataError(f"{reuse} is not a benchmark build (expected one <name>.json written by build_benchmark)")
+    info = infos[0]
+    if info.get("partial") or info.get("raw_kept"):
+        raise DataError(f"{reuse} is a partial build or kept its raw frames; reuse a complete build")
+    mine = to_jsonable(dataclasses.asdict(recipe))
+    theirs = info["recipe"]
+    differ = sorted(k for k in mine if k not in ("name", "scenes") and mine[k] != theirs.get(k))
+    if info.get("generator_version") != GENERATOR_VERSION:
+        differ.append("generator_version")
+    if differ:
+        raise DataError(f"cannot reuse {reuse}: it was built with other settings ({', '.join(differ)})")
+    split_of = {n: sp for sp, names in info["scenes"].items() for n in names}
+    names = {name for split, name, seed in scenes
+             if info["scene_seeds"].get(name) == seed and split_of.get(name) == split and (reuse / name).is_dir()}
+    return info, names
+
+
+def _copy_scene(src: Path, dst: Path) -> None:
+    """Hard-link (else copy) a prepared scene folder."""
+    import shutil
+
+    def link_or_copy(a, b):
+        try:
+            os.link(a, b)
+        except OSError:
+            shutil.copy2(a, b)
+
+    shutil.copytree(src, dst, copy_function=link_or_copy, dirs_exist_ok=True)
 
 
 def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_raw: bool = False, progress: bool = True,
-                    max_scenes_per_split: int | None = None, overwrite: bool = False) -> dict:
+                    max_scenes_per_split: int | None = None, overwrite: bool = False,
+                    reuse: str | Path | None = None) -> dict:
     """Build the benchmark into ``out``; returns the info written to ``out/<name>.json``.
 
     Args:
         max_scenes_per_split: build only the first N scenes of each split (a partial build
             to measure time; its info says ``"partial": true``).
         overwrite: rebuild into a folder that already holds a build.
+        reuse: a complete build of another recipe with the same seed and rendering/pairing
+            settings (e.g. synth-v1 for synth-v1w): its scenes that this recipe also has (same
+            name, seed and split) are hard-linked and their pairs taken from its metadata
+            instead of being rendered again. The result equals a build from nothing; its info
+            lists the reused scenes, and the render/prepare counts cover the rendered ones.
     """
     out = Path(out)
     info_path = out / f"{recipe.name}.json"
@@ -88,12 +141,24 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
     scenes = recipe.scene_list()
     if max_scenes_per_split is not None:
         scenes = [s for s in scenes if int(s[1].rsplit("-", 1)[1]) < max_scenes_per_split]
+    reused: set[str] = set()
+    if reuse is not None:
+        reuse = Path(reuse)
+        if reuse.resolve() == out.resolve():
+            raise DataError("reuse must be another folder than out")
+        _, reused = _reusable_scenes(reuse, recipe, scenes)
+    to_build = [s for s in scenes if s[1] not in reused]
     raw = out / "raw"
     t0 = time.perf_counter()
-    synth_info = synthesize(raw, len(scenes), recipe.seed, recipe.synth_config(), names=[s[1] for s in scenes],
-                            seeds=[s[2] for s in scenes], progress=progress, overwrite=True)
+    if to_build:
+        synth_info = synthesize(raw, len(to_build), recipe.seed, recipe.synth_config(), names=[s[1] for s in to_build],
+                                seeds=[s[2] for s in to_build], progress=progress, overwrite=True)
+        del synth_info
     t_render = time.perf_counter() - t0
-    report = prepare(raw, out, recipe.prepare, scene_splits={s[1]: s[0] for s in scenes}, progress=progress)
+    report = prepare(raw, out, recipe.prepare, scene_splits={s[1]: s[0] for s in to_build}, progress=progress) \
+        if to_build else PrepareReport(config=dataclasses.asdict(recipe.prepare))
+    if reused:
+        _merge_reused(reuse, out, scenes, reused, report)
     t_total = time.perf_counter() - t0
     if not keep_raw:
         remove_tree(raw)
@@ -102,6 +167,7 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
 
     info = {
         "name": recipe.name, "partial": max_scenes_per_split is not None,
+        "reused_from": str(reuse) if reused else None, "reused_scenes": sorted(reused),
         "recipe": to_jsonable(dataclasses.asdict(recipe)), "generator_version": GENERATOR_VERSION,
         "scenes": {sp: [s[1] for s in scenes if s[0] == sp] for sp in SPLITS},
         "pairs": report.pairs, "fragments": report.fragments, "images": report.images, "candidates": report.candidates,
@@ -114,19 +180,39 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
         "frames_rendered": len(scenes) * recipe.sequences_per_scene * recipe.frames_per_sequence,
         "scene_seeds": {s[1]: s[2] for s in scenes},
     }
-    del synth_info
     atomic_write_bytes(info_path, (json.dumps(info, indent=1) + "\n").encode())
     return info
+
+
+def _merge_reused(reuse: Path, out: Path, scenes: list[tuple[str, str, int]], reused: set[str],
+                  report: PrepareReport) -> None:
+    """Link the reused scenes into ``out`` and merge their pairs into its metadata, in recipe scene order."""
+    order = {name: i for i, (_, name, _) in enumerate(scenes)}
+    for name in sorted(reused):
+        _copy_scene(reuse / name, out / name)
+    for split in SPLITS:
+        old = reuse / "metadata" / f"{split}.pkl"
+        rows = [r for r in read_metadata(old) if r["scene_name"] in reused] if old.is_file() else []
+        new = out / "metadata" / f"{split}.pkl"
+        rows += read_metadata(new) if new.is_file() else []
+        if not rows:
+            continue
+        rows.sort(key=lambda r: order[r["scene_name"]])  # stable: a scene's pairs keep their order
+        write_metadata(new, rows)
+        report.pairs[split] = len(rows)
 
 
 if __name__ == "__main__":  # python -m m23d.data.benchmark OUT
     import argparse
 
-    ap = argparse.ArgumentParser(description="Build the synth-v1 benchmark.")
+    ap = argparse.ArgumentParser(description="Build the synth-v1 benchmark (or synth-v1w, its 3x wider train split).")
     ap.add_argument("out")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default=SYNTH_V1.name)
+    ap.add_argument("--reuse", default=None, help="a complete build whose matching scenes are linked, not rendered")
     ap.add_argument("--keep-raw", action="store_true")
     ap.add_argument("--max-scenes-per-split", type=int, default=None)
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args()
-    print(json.dumps(build_benchmark(a.out, keep_raw=a.keep_raw, max_scenes_per_split=a.max_scenes_per_split,
-                                     overwrite=a.overwrite)["pairs"]))
+    print(json.dumps(build_benchmark(a.out, RECIPES[a.recipe], keep_raw=a.keep_raw,
+                                     max_scenes_per_split=a.max_scenes_per_split, overwrite=a.overwrite,
+                                     reuse=a.reuse)["pairs"]))

@@ -25,6 +25,15 @@ def test_series_are_smoothed_and_in_percent(tmp_path):
     assert list(s["IR"][1]) == pytest.approx([0, 1, 2, 3])
 
 
+def test_a_fine_tuned_run_continues_at_its_init_step(tmp_path):
+    run = _run(tmp_path / "a", 0.001)
+    (run / "train_config.json").write_text(json.dumps({"train": {}, "init_from": {"step": 12000}}))
+    s = run_series(run, smooth=1)
+    assert s["L_coarse"][0][0] == 12001 and list(s["IR"][0]) == [12010, 12020, 12030, 12040]
+    (run / "train_config.json").write_text(json.dumps({"train": {}}))
+    assert run_series(run, smooth=1)["L_coarse"][0][0] == 1
+
+
 def test_picture_has_one_colour_per_run(tmp_path):
     runs = [_run(tmp_path / "a", 0.001), _run(tmp_path / "b", 0.002)]
     pic = draw_curves(runs, ["a", "b"], smooth=5, panel_size=(300, 200))

@@ -283,6 +283,12 @@ def test_resume_accepts_changed_matching_thresholds(toy, tmp_path):
     cfg = cfg.replace(matching=dataclasses.replace(cfg.matching, min_inliers=cfg.matching.min_inliers + 7))
     res = train(toy, tmp_path / "run", config=cfg, train_cfg=base.replace(max_steps=2), resume=tmp_path / "run")
     assert res.step == 2
+    from m23d.models import load_checkpoint
+
+    # ... and they are what the new checkpoint holds (an exported model carries the rule of its config)
+    assert load_checkpoint(res.checkpoint).config.matching == cfg.matching
+    tuned = train(toy, tmp_path / "tuned", config=cfg, train_cfg=base, init_from=tmp_path / "run")
+    assert load_checkpoint(tuned.checkpoint).config == cfg
 
 
 def test_gt_radii_follow_the_matcher_config():
@@ -334,3 +340,48 @@ def test_every_epoch_draws_its_own_pairs(toy, tmp_path):
     assert [r["epoch"] for r in rows] == list(range(6))
     expected = [int(_epoch_order(cfg.seed, e, 2)[0]) for e in range(6)]
     assert [r["pair"] for r in rows] == expected and len(set(expected)) == 2
+
+
+def test_init_from_starts_a_new_run_from_the_weights(toy, tmp_path, monkeypatch):
+    """Fine-tuning: the new run starts at step 0 from the checkpoint's matcher and MAE/RL weights,
+    with a fresh optimiser and its own settings, and records where it started."""
+    from m23d.models import load_checkpoint
+
+    cfg = TrainConfig(epochs=1, mask_strategy="srlm", **FAST)
+    first = train(toy, tmp_path / "a", config="tiny", train_cfg=cfg.replace(max_steps=2))
+    a = load_checkpoint(first.checkpoint)
+    tuned_cfg = cfg.replace(max_steps=1, lr=3e-5, lr_decay=0.99)
+    with monkeypatch.context() as m:  # a step that updates nothing: the saved weights must be the init's
+        m.setattr(torch.optim.Adam, "step", lambda self, closure=None: None)
+        tuned = train(toy, tmp_path / "b", config="tiny", train_cfg=tuned_cfg, init_from=tmp_path / "a")
+    b = load_checkpoint(tuned.checkpoint)
+    assert tuned.step == 1
+    assert _tensors_equal(a.matcher.state_dict(), b.matcher.state_dict())
+    assert _tensors_equal(a.train_state["aux_model"], b.train_state["aux_model"])
+    assert b.train_state["optimizer"]["state"] == {}  # fresh: nothing carried over from a's optimiser
+    assert b.train_state["train_config"]["lr"] == 3e-5
+    assert b.neighbor_limits == a.neighbor_limits
+    assert b.provenance["init_from"]["step"] == b.provenance["init_from"]["total_steps"] == 2
+    assert a.provenance["total_steps"] == 2 and b.provenance["total_steps"] == 3  # 2 behind the init + 1
+    assert b.provenance["init_from"]["checkpoint"].endswith("last.pt")
+    assert json.loads((tmp_path / "b" / "train_config.json").read_text())["init_from"] == b.provenance["init_from"]
+    # a real step changes the weights; a resume of the fine-tuned run keeps its origin
+    more = train(toy, tmp_path / "b", config="tiny", train_cfg=tuned_cfg.replace(max_steps=2), resume=tmp_path / "b")
+    c = load_checkpoint(more.checkpoint)
+    assert more.step == 2 and not _tensors_equal(a.matcher.state_dict(), c.matcher.state_dict())
+    assert c.provenance["init_from"] == b.provenance["init_from"]
+    # another MAE/RL setup: the matcher is taken, the training heads start fresh
+    with monkeypatch.context() as m:
+        m.setattr(torch.optim.Adam, "step", lambda self, closure=None: None)
+        plain = train(toy, tmp_path / "c", config="tiny", init_from=tmp_path / "a",
+                      train_cfg=cfg.replace(max_steps=1, mask_strategy="none", image_mae=False, point_mae=False))
+    assert _tensors_equal(a.matcher.state_dict(), load_checkpoint(plain.checkpoint).matcher.state_dict())
+
+
+def test_init_from_refuses_another_network_and_resume_together(toy, tmp_path):
+    cfg = TrainConfig(epochs=1, max_steps=1, mask_strategy="none", **FAST)
+    train(toy, tmp_path / "a", config="tiny", train_cfg=cfg)
+    with pytest.raises(ConfigError, match="cannot start from"):
+        train(toy, tmp_path / "b", config="small", train_cfg=cfg, init_from=tmp_path / "a")
+    with pytest.raises(ConfigError, match="not both"):
+        train(toy, tmp_path / "a", config="tiny", train_cfg=cfg, init_from=tmp_path / "a", resume=tmp_path / "a")

@@ -26,12 +26,25 @@ def _read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def step_offset(run: str | Path) -> int:
+    """Steps before this run's own: the init checkpoint's step for a run started with ``--init-from``, else 0."""
+    from m23d.train.trainer import init_steps
+
+    cfg = Path(run) / "train_config.json"
+    return init_steps(json.loads(cfg.read_text())) if cfg.is_file() else 0
+
+
 def run_series(run: str | Path, smooth: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{panel key: (steps, values)} of one run folder; losses moving-averaged over ``smooth`` steps."""
+    """{panel key: (steps, values)} of one run folder; losses moving-averaged over ``smooth`` steps.
+
+    Steps are total steps: a run started from another's weights (``--init-from``) continues at
+    the init checkpoint's step, so that it is drawn after the run it came from.
+    """
     run = Path(run)
     train = _read_jsonl(run / "train_log.jsonl")
+    offset = step_offset(run)
     out = {}
-    steps = np.array([r["step"] for r in train], float)
+    steps = offset + np.array([r["step"] for r in train], float)
     for key in ("L_coarse", "L_fine"):
         v = np.array([r[key] for r in train], float)
         if len(v) >= smooth > 1:
@@ -41,7 +54,7 @@ def run_series(run: str | Path, smooth: int) -> dict[str, tuple[np.ndarray, np.n
             out[key] = (steps, v)
     val_path = run / "val_log.jsonl"
     val = _read_jsonl(val_path) if val_path.is_file() else []
-    out["IR"] = (np.array([r["step"] for r in val], float), 100 * np.array([r["IR"] for r in val], float))
+    out["IR"] = (offset + np.array([r["step"] for r in val], float), 100 * np.array([r["IR"] for r in val], float))
     return out
 
 

@@ -261,6 +261,7 @@ def _save(
         "steps": prog.step, "epochs_completed": prog.epoch, "mask_strategy": tcfg.mask_strategy,
         "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     })
+    prov["total_steps"] = prog.step + init_steps(provenance)
     last = out / LAST
     save_checkpoint(last, model.matcher, limits, provenance=prov, train_state=train_state)  # atomic
     if keep_step_file:
@@ -275,6 +276,13 @@ def _save(
             for f in old:
                 f.unlink(missing_ok=True)
     return last
+
+
+def init_steps(provenance: dict) -> int:
+    """Training steps behind a run's initial weights: 0 for a run from scratch, else those of its
+    ``--init-from`` checkpoint (``total_steps``, or ``step`` in records written before it existed)."""
+    init = provenance.get("init_from") or {}
+    return int(init.get("total_steps") or init.get("step") or 0)
 
 
 def _resume_path(resume: str | os.PathLike) -> Path:
@@ -305,6 +313,29 @@ def _merge_resumed(saved: TrainConfig, requested: TrainConfig | None) -> TrainCo
             + ", ".join(f"{k}={x!r} (requested {y!r})" for k, (x, y) in sorted(fixed.items()))
         )
     return saved.replace(**{k: b[k] for k in RESUME_OVERRIDABLE})
+
+
+def _check_same_network(ckpt, cfg: MatcherConfig, verb: str) -> None:
+    """ConfigError unless the checkpoint's network config equals ``cfg`` (inference-time matching settings aside)."""
+    saved, wanted = ckpt.config.to_dict(), cfg.to_dict()
+    differ = sorted(k for k in saved if k != "matching" and saved[k] != wanted[k])
+    if differ:
+        raise ConfigError(
+            f"cannot {verb}: the checkpoint was trained with config {ckpt.config.name!r}, which differs from the "
+            f"requested {cfg.name!r} in {', '.join(differ)} (pass the same --config)"
+        )
+
+
+def _load_training_heads(model: "M23DTrainModel", init, init_from) -> str:
+    """Load the init checkpoint's MAE/RL weights into ``model.aux`` when they fit; returns what happened."""
+    state = (init.train_state or {}).get("aux_model")
+    if not state:
+        return f"started from the matcher of {init_from}; its checkpoint has no MAE/RL weights (fresh ones)"
+    try:
+        model.aux.load_state_dict(state, strict=True)
+    except RuntimeError:
+        return f"started from the matcher of {init_from}; its MAE/RL parts differ from this run's (fresh ones)"
+    return f"started from the matcher and MAE/RL weights of {init_from} (new optimiser, schedule and step count)"
 
 
 def resumed_train_config(resume: str | os.PathLike) -> TrainConfig:
@@ -338,6 +369,7 @@ def train(
     train_cfg: TrainConfig | None = None,
     resume: str | os.PathLike | None = None,
     log: Callable[[str], None] | None = None,
+    init_from: str | os.PathLike | None = None,
 ) -> TrainResult:
     """Train (or continue training) the matcher with the full M23D objective.
 
@@ -352,12 +384,16 @@ def train(
             differ from them only in ``RESUME_OVERRIDABLE`` (epochs, max_steps, ...); see
             ``resumed_train_config``.
         log: called with one-line messages (default: print to stderr when progress is on).
+        init_from: a checkpoint file or run folder whose weights start a *new* run (fine-tuning,
+            e.g. on more data or with another schedule): the matcher, its neighbour limits and,
+            when this run trains the same MAE/RL parts, their weights; a fresh optimiser,
+            schedule and step count, and any ``train_cfg``. The run's provenance records it.
 
     Returns:
         TrainResult.
 
     Raises:
-        ConfigError: unknown config name, incompatible resume.
+        ConfigError: unknown config name, incompatible resume / init_from, both given.
         DataError: no training split / an empty split.
         TrainingError: a loss became NaN/Inf (after saving the last good state).
     """
@@ -374,17 +410,15 @@ def train(
         raise DataError(f"no train.pkl in {data} (nor in {Path(data) / 'metadata'}); expected 2D3D-MATR metadata")
     val_pkl = find_split(data, "val")
 
-    ckpt = None
+    if resume is not None and init_from is not None:
+        raise ConfigError("pass either resume (continue a run) or init_from (start a new run from its weights), not both")
+    ckpt = init = None
+    if init_from is not None:
+        init = load_checkpoint(_resume_path(init_from))
+        _check_same_network(init, cfg, "start from")
     if resume is not None:
         ckpt = load_checkpoint(_resume_path(resume))
-        saved, wanted = ckpt.config.to_dict(), cfg.to_dict()
-        # inference-time matching settings do not define the network: the requested ones apply
-        differ = sorted(k for k in saved if k != "matching" and saved[k] != wanted[k])
-        if differ:
-            raise ConfigError(
-                f"cannot resume: the checkpoint was trained with config {ckpt.config.name!r}, which differs from the "
-                f"requested {cfg.name!r} in {', '.join(differ)} (pass the same --config)"
-            )
+        _check_same_network(ckpt, cfg, "resume")
         ts = ckpt.train_state
         if not isinstance(ts, dict) or "train_config" not in ts or ts.get("version") != TRAIN_STATE_VERSION:
             raise ConfigError("cannot resume: the checkpoint holds no (compatible) training state; it can only be exported")
@@ -393,8 +427,8 @@ def train(
 
     train_ds = PairDataset(train_pkl, cfg, tcfg, augment=True)
     val_ds = PairDataset(val_pkl, cfg, tcfg, augment=False, max_pairs=tcfg.max_val_pairs) if val_pkl else None
-    if ckpt is not None:
-        limits = ckpt.neighbor_limits
+    if ckpt is not None or init is not None:
+        limits = (ckpt or init).neighbor_limits
     else:
         limits = calibrate_neighbor_limits(train_ds.calibration_clouds(tcfg.calibration_pairs), cfg.points)
         say(f"neighbour limits calibrated on {min(len(train_ds), tcfg.calibration_pairs)} training clouds: {limits}")
@@ -407,8 +441,13 @@ def train(
         torch.set_num_threads(int(tcfg.num_threads))
     torch.manual_seed(tcfg.seed)
     random.seed(tcfg.seed)
-    matcher = ckpt.matcher if ckpt is not None else build_matcher(cfg)
+    matcher = ckpt.matcher if ckpt is not None else init.matcher if init is not None else build_matcher(cfg)
+    # the network is the checkpoint's; the inference-time matching settings (acceptance rule, PnP, ...) are the
+    # requested config's, so that they travel with the new checkpoints and the models exported from them
+    matcher.cfg = matcher.cfg.replace(matching=cfg.matching)
     model = M23DTrainModel(matcher, cfg, tcfg).to(device)
+    if init is not None:
+        say(_load_training_heads(model, init, init_from))
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tcfg.lr_decay)
@@ -427,7 +466,6 @@ def train(
         _set_rng_state(ts.get("rng", {}))
         _truncate_log(train_log, prog.step)
         say(f"resumed from {resume} at step {prog.step} (epoch {prog.epoch}, pair {prog.position})")
-    (out / "train_config.json").write_text(json.dumps({"matcher": cfg.to_dict(), "train": tcfg.to_dict()}, indent=2))
     provenance = {
         "trained_by": "m23d train",
         "train_data": str(train_pkl),
@@ -435,6 +473,21 @@ def train(
         "seed": tcfg.seed,
         "train_config": tcfg.to_dict(),
     }
+    if init is not None:
+        provenance["init_from"] = {
+            "checkpoint": str(_resume_path(init_from)),
+            "step": (init.train_state or {}).get("step"),
+            # steps behind those weights, counting the runs the init run itself started from
+            "total_steps": init.provenance.get("total_steps", (init.train_state or {}).get("step")),
+            "train_data": init.provenance.get("train_data"),
+            **({"init_from": init.provenance["init_from"]} if "init_from" in init.provenance else {}),
+        }
+    if ckpt is not None and "init_from" in ckpt.provenance:
+        provenance["init_from"] = ckpt.provenance["init_from"]
+    record = {"matcher": cfg.to_dict(), "train": tcfg.to_dict()}
+    if "init_from" in provenance:  # a fine-tuned run: where its weights came from (its steps count from 0)
+        record["init_from"] = provenance["init_from"]
+    (out / "train_config.json").write_text(json.dumps(record, indent=2))
 
     # An epoch is a fresh random draw of `epoch_pairs` pairs (the whole split by default), so that the
     # per-epoch schedule (lr decay, MAE start, RL warm-up, validation) also works on CPU budgets.

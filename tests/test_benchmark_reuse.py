@@ -1,0 +1,77 @@
+"""A benchmark built on top of another one's scenes (synth-v1w from synth-v1) equals a build from nothing."""
+from __future__ import annotations
+
+import filecmp
+import json
+
+import numpy as np
+import pytest
+
+from m23d.data.benchmark import RECIPES, SYNTH_V1, SYNTH_V1W, BenchmarkRecipe, build_benchmark
+from m23d_infer.dataset import read_metadata
+from m23d_infer.errors import DataError
+
+TINY = dict(frames_per_sequence=50, height=24, width=32)
+
+
+def _same_tree(a, b) -> bool:
+    cmp = filecmp.dircmp(a, b)
+    if cmp.left_only or cmp.right_only or cmp.diff_files or cmp.funny_files:
+        return False
+    return all(_same_tree(a / d, b / d) for d in cmp.common_dirs)
+
+
+def _same_rows(x: list[dict], y: list[dict]) -> bool:
+    return len(x) == len(y) and all(
+        r.keys() == s.keys() and all(np.array_equal(r[k], s[k]) for k in r) for r, s in zip(x, y)
+    )
+
+
+def test_synth_v1w_shares_synth_v1s_scenes():
+    a, b = SYNTH_V1.scene_list(), SYNTH_V1W.scene_list()
+    assert RECIPES == {"synth-v1": SYNTH_V1, "synth-v1w": SYNTH_V1W}
+    assert SYNTH_V1W.scenes == (3 * SYNTH_V1.scenes[0],) + SYNTH_V1.scenes[1:]
+    assert set(a) <= set(b)  # same names, seeds and splits: val/test identical, train extended
+    assert [s for s in b if s[0] != "train"] == [s for s in a if s[0] != "train"]
+
+
+def test_reuse_build_equals_a_fresh_build(tmp_path):
+    small = BenchmarkRecipe(name="small-b", scenes=(1, 1, 0), **TINY)
+    wide = BenchmarkRecipe(name="wide-b", scenes=(2, 1, 0), **TINY)
+    build_benchmark(tmp_path / "small", small, progress=False)
+    reused = build_benchmark(tmp_path / "reused", wide, progress=False, reuse=tmp_path / "small")
+    fresh = build_benchmark(tmp_path / "fresh", wide, progress=False)
+    assert reused["reused_scenes"] == ["train-000", "val-000"] and fresh["reused_scenes"] == []
+    assert reused["pairs"] == fresh["pairs"] and reused["pairs"]["train"] > 0
+    for split in ("train", "val"):
+        r = read_metadata(tmp_path / "reused" / "metadata" / f"{split}.pkl")
+        f = read_metadata(tmp_path / "fresh" / "metadata" / f"{split}.pkl")
+        assert _same_rows(r, f)
+    for scene in ("train-000", "train-001", "val-000"):
+        assert _same_tree(tmp_path / "reused" / scene, tmp_path / "fresh" / scene)
+    assert json.loads((tmp_path / "reused" / "wide-b.json").read_text())["reused_from"] == str(tmp_path / "small")
+
+
+def test_reuse_refuses_other_settings_and_non_builds(tmp_path):
+    build_benchmark(tmp_path / "small", BenchmarkRecipe(name="s", scenes=(1, 0, 0), **TINY), progress=False)
+    other = BenchmarkRecipe(name="o", scenes=(2, 0, 0), **{**TINY, "height": 32})
+    with pytest.raises(DataError, match="other settings.*height"):
+        build_benchmark(tmp_path / "o", other, progress=False, reuse=tmp_path / "small")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match="not a benchmark build"):
+        build_benchmark(tmp_path / "x", other, progress=False, reuse=tmp_path / "empty")
+    with pytest.raises(DataError, match="another folder"):
+        build_benchmark(tmp_path / "small", other, progress=False, reuse=tmp_path / "small", overwrite=True)
+
+
+def test_cli_names_the_recipes(tmp_path):
+    from typer.testing import CliRunner
+
+    from m23d.cli.app import app
+
+    res = CliRunner().invoke(app, ["data", "synth-v1", str(tmp_path / "b"), "--recipe", "synth-v9", "--quiet"])
+    assert res.exit_code == 2
+    assert "unknown recipe 'synth-v9'" in res.output and "synth-v1w" in res.output
+    res = CliRunner().invoke(app, ["data", "synth-v1", str(tmp_path / "b"), "--recipe", "synth-v1w",
+                                   "--reuse", str(tmp_path), "--quiet"])
+    assert res.exit_code == 2 and "not a benchmark build" in res.output

@@ -79,14 +79,18 @@ SYNTH_V1W = BenchmarkRecipe(name="synth-v1w", scenes=(120, 5, 10))
 RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W)}
 
 
-def _reusable_scenes(reuse: Path, recipe: BenchmarkRecipe, scenes: list[tuple[str, str, int]]) -> tuple[dict, set[str]]:
-    """(the reused build's info, names of ``scenes`` it holds with the same seed and split).
+def _reusable_scenes(reuse: Path, recipe: BenchmarkRecipe, scenes: list[tuple[str, str, int]]) -> set[str]:
+    """Names of the ``scenes`` that the build in ``reuse`` holds with the same seed and split.
 
     Raises DataError when ``reuse`` is no complete build, or was built with other rendering or
     pairing settings (then none of its scenes equals this recipe's).
     """
-    infos = sorted(reuse.glob("*.json"))
-    infos = [json.loads(f.read_text()) for f in infos]
+    infos = []
+    for f in sorted(reuse.glob("*.json")):
+        try:
+            infos.append(json.loads(f.read_text()))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            continue
     infos = [i for i in infos if isinstance(i, dict) and "scene_seeds" in i and "recipe" in i]
     if len(infos) != 1:
         raise DataError(f"{reuse} is not a benchmark build (expected one <name>.json written by build_benchmark)")
@@ -101,9 +105,8 @@ def _reusable_scenes(reuse: Path, recipe: BenchmarkRecipe, scenes: list[tuple[st
     if differ:
         raise DataError(f"cannot reuse {reuse}: it was built with other settings ({', '.join(differ)})")
     split_of = {n: sp for sp, names in info["scenes"].items() for n in names}
-    names = {name for split, name, seed in scenes
-             if info["scene_seeds"].get(name) == seed and split_of.get(name) == split and (reuse / name).is_dir()}
-    return info, names
+    return {name for split, name, seed in scenes
+            if info["scene_seeds"].get(name) == seed and split_of.get(name) == split and (reuse / name).is_dir()}
 
 
 def _copy_scene(src: Path, dst: Path) -> None:
@@ -146,7 +149,7 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
         reuse = Path(reuse)
         if reuse.resolve() == out.resolve():
             raise DataError("reuse must be another folder than out")
-        _, reused = _reusable_scenes(reuse, recipe, scenes)
+        reused = _reusable_scenes(reuse, recipe, scenes)
     to_build = [s for s in scenes if s[1] not in reused]
     raw = out / "raw"
     t0 = time.perf_counter()

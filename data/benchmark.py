@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -111,8 +112,6 @@ def _reusable_scenes(reuse: Path, recipe: BenchmarkRecipe, scenes: list[tuple[st
 
 def _copy_scene(src: Path, dst: Path) -> None:
     """Hard-link (else copy) a prepared scene folder."""
-    import shutil
-
     def link_or_copy(a, b):
         try:
             os.link(a, b)
@@ -154,9 +153,8 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
     raw = out / "raw"
     t0 = time.perf_counter()
     if to_build:
-        synth_info = synthesize(raw, len(to_build), recipe.seed, recipe.synth_config(), names=[s[1] for s in to_build],
-                                seeds=[s[2] for s in to_build], progress=progress, overwrite=True)
-        del synth_info
+        synthesize(raw, len(to_build), recipe.seed, recipe.synth_config(), names=[s[1] for s in to_build],
+                   seeds=[s[2] for s in to_build], progress=progress, overwrite=True)
     t_render = time.perf_counter() - t0
     report = prepare(raw, out, recipe.prepare, scene_splits={s[1]: s[0] for s in to_build}, progress=progress) \
         if to_build else PrepareReport(config=dataclasses.asdict(recipe.prepare))

@@ -414,7 +414,8 @@ def train(
         raise ConfigError("pass either resume (continue a run) or init_from (start a new run from its weights), not both")
     ckpt = init = None
     if init_from is not None:
-        init = load_checkpoint(_resume_path(init_from))
+        init_path = _resume_path(init_from)
+        init = load_checkpoint(init_path)
         _check_same_network(init, cfg, "start from")
     if resume is not None:
         ckpt = load_checkpoint(_resume_path(resume))
@@ -475,7 +476,7 @@ def train(
     }
     if init is not None:
         provenance["init_from"] = {
-            "checkpoint": str(_resume_path(init_from)),
+            "checkpoint": str(init_path),
             "step": (init.train_state or {}).get("step"),
             # steps behind those weights, counting the runs the init run itself started from
             "total_steps": init.provenance.get("total_steps", (init.train_state or {}).get("step")),

@@ -16,7 +16,7 @@ import numpy as np
 from m23d_infer.errors import DataError
 
 #: BGR line colours, one per run (cycled).
-COLOURS = ((200, 90, 30), (40, 130, 240), (60, 170, 60), (160, 60, 170))
+COLOURS = ((200, 90, 30), (40, 130, 240), (60, 170, 60), (160, 60, 170), (30, 30, 200), (120, 120, 120))
 PANELS = (("L_coarse", "coarse loss"), ("L_fine", "fine loss"), ("IR", "val IR (%)"))
 
 

@@ -12,8 +12,11 @@ training ground truth (``m23d.train.gt``):
   overlapping matched node pairs, and inside the GT node pairs (min overlap > the coarse positive
   overlap: an oracle coarse level), against a random pixel-point pick inside the same oracle pairs;
 * fine locality: for sampled GT pixel-point pairs, the best-scoring pixel within +-``window`` fine
-  pixels of the true one is right (< 5 cm) how often, against a random valid pixel of that window;
-  and how much the cosine varies inside the window (max - min of the mean profile);
+  pixels of the true one is right (< 5 cm) how often, against a random valid pixel of that window,
+  for all points and split into planar points and points with 3-D structure (surface variation of
+  the stage-0 neighbours > ``structure``); how much the cosine varies inside the window (max - min
+  of the mean profile) and where that profile peaks; how often the best pixel lies on the window's
+  outer ring (a descriptor that only varies smoothly puts it there);
 * descriptor spread: mean cosine between random image pixels, random points, GT pairs and random pairs.
 """
 from __future__ import annotations
@@ -30,7 +33,7 @@ import torch
 from m23d_infer.metrics import MetricConfig, inlier_ratio
 from m23d_infer.postprocess.matching import CoarseMatches, coarse_match, fine_match
 
-__all__ = ["diagnose", "main"]
+__all__ = ["diagnose", "main", "surface_variation", "format_report"]
 
 
 def _fine_ir(sample, fine, threshold: float) -> float:
@@ -67,8 +70,27 @@ def _random_pick_ir(sample, pairs: CoarseMatches, rng: np.random.Generator, thre
     return float(np.mean(hits)) if hits else float("nan")
 
 
+def surface_variation(points: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
+    """(N,) lambda_min / (lambda_0 + lambda_1 + lambda_2) of each point's neighbour set (0 = planar, 1/3 = isotropic).
+
+    Args:
+        points: (N, 3) stage-0 points (m).
+        neighbors: (N, K) neighbour indices, padded with N (the KPConv lists of ``PointPyramid``).
+    """
+    n = points.shape[0]
+    padded = torch.cat([points, torch.zeros(1, 3, dtype=points.dtype)])
+    valid = (neighbors < n).to(points.dtype)[..., None]  # (N, K, 1)
+    count = valid.sum(1).clamp(min=1)
+    nb = padded[neighbors]
+    mean = (nb * valid).sum(1) / count
+    centred = (nb - mean[:, None]) * valid
+    cov = centred.transpose(1, 2) @ centred / count[..., None]
+    eig = torch.linalg.eigvalsh(cov.double()).clamp(min=0)  # ascending
+    return (eig[:, 0] / eig.sum(1).clamp(min=1e-12)).to(points.dtype)
+
+
 def _locality(sample, img_fine: torch.Tensor, pcd_fine: torch.Tensor, window: int, threshold: float,
-              rng: np.random.Generator, n: int = 500) -> dict:
+              rng: np.random.Generator, n: int = 500, structure: float = 0.05) -> dict:
     d, h, w = img_fine.shape[1:]
     feats = img_fine.reshape(d, -1).t()
     px, pt = sample.fine_gt.pixels, sample.fine_gt.points
@@ -87,11 +109,29 @@ def _locality(sample, img_fine: torch.Tensor, pcd_fine: torch.Tensor, window: in
     err = torch.linalg.norm(sample.img_geom.points[cand] - sample.pcd_geom.points_cam[pt][:, None], dim=-1)
     good = (err < threshold) & valid
     best = cos.masked_fill(~valid, -1e9).argmax(1)
-    return {
-        "local_top1": float(good[torch.arange(len(pt)), best].float().mean()),
-        "local_chance": float((good.float().sum(1) / valid.float().sum(1).clamp(min=1)).mean()),
+    hit = good[torch.arange(len(pt)), best].float()
+    chance = good.float().sum(1) / valid.float().sum(1).clamp(min=1)
+    side = 2 * window + 1
+    on_border = ((dy.abs() == window) | (dx.abs() == window)).reshape(-1)  # the window's outer ring
+    peak = int(profile.argmax())
+    out = {
+        "local_top1": float(hit.mean()),
+        "local_chance": float(chance.mean()),
         "window_cos_range": float(profile.max() - profile.min()),
+        # a descriptor that only varies smoothly (a gradient over the window) puts its best pixel on the ring
+        "local_best_on_border": float(on_border[best].float().mean()),
+        "local_border_chance": float(((valid & on_border).float().sum(1) / valid.float().sum(1).clamp(min=1)).mean()),
+        "profile_peak_dy": float(peak // side - window),
+        "profile_peak_dx": float(peak % side - window),
     }
+    # planar points (a flat neighbourhood) against points with 3-D structure (edges, corners, objects)
+    structured = surface_variation(sample.points[0], sample.neighbors[0])[pt] > structure
+    out["structured_fraction"] = float(structured.float().mean())
+    for name, sel in (("planar", ~structured), ("structured", structured)):
+        if sel.any():
+            out[f"local_top1_{name}"] = float(hit[sel].mean())
+            out[f"local_chance_{name}"] = float(chance[sel].mean())
+    return out
 
 
 @torch.no_grad()
@@ -184,6 +224,11 @@ def format_report(report: dict) -> str:
         f" (random pick {pct('fine_ir_random_pick')})",
         f"fine locality (+-{report['window']} px): best pixel right {pct('local_top1')} (random pixel "
         f"{pct('local_chance')}); cosine range in the window {num('window_cos_range')}",
+        f"  planar points: {pct('local_top1_planar')} (random {pct('local_chance_planar')}); points with 3-D "
+        f"structure ({pct('structured_fraction')} of them): {pct('local_top1_structured')} (random "
+        f"{pct('local_chance_structured')})",
+        f"  best pixel on the window's outer ring {pct('local_best_on_border')} (random {pct('local_border_chance')});"
+        f" mean-profile peak at (dy, dx) = ({num('profile_peak_dy')}, {num('profile_peak_dx')}) px",
         f"mean cosine: image-image {num('cos_img_img')}, point-point {num('cos_pcd_pcd')}, GT pairs "
         f"{num('cos_gt_pairs')}, random pairs {num('cos_random_pairs')}",
     ])

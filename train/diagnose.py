@@ -71,11 +71,12 @@ def _random_pick_ir(sample, pairs: CoarseMatches, rng: np.random.Generator, thre
 
 
 def surface_variation(points: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
-    """(N,) lambda_min / (lambda_0 + lambda_1 + lambda_2) of each point's neighbour set (0 = planar, 1/3 = isotropic).
+    """(M,) lambda_min / (lambda_0 + lambda_1 + lambda_2) of each neighbour set (0 = planar, 1/3 = isotropic).
 
     Args:
         points: (N, 3) stage-0 points (m).
-        neighbors: (N, K) neighbour indices, padded with N (the KPConv lists of ``PointPyramid``).
+        neighbors: (M, K) neighbour indices into ``points``, padded with N (rows of the KPConv lists of
+            ``PointPyramid``: pass only the rows of the points you need).
     """
     n = points.shape[0]
     padded = torch.cat([points, torch.zeros(1, 3, dtype=points.dtype)])
@@ -125,7 +126,7 @@ def _locality(sample, img_fine: torch.Tensor, pcd_fine: torch.Tensor, window: in
         "profile_peak_dx": float(peak % side - window),
     }
     # planar points (a flat neighbourhood) against points with 3-D structure (edges, corners, objects)
-    structured = surface_variation(sample.points[0], sample.neighbors[0])[pt] > structure
+    structured = surface_variation(sample.points[0], sample.neighbors[0][pt]) > structure
     out["structured_fraction"] = float(structured.float().mean())
     for name, sel in (("planar", ~structured), ("structured", structured)):
         if sel.any():

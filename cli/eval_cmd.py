@@ -14,6 +14,7 @@ def eval_command(
     metadata: Path = typer.Argument(..., help="2D3D-MATR metadata pickle of a split (e.g. data/synth-v1/metadata/test.pkl)."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="m23d ONNX model (default: the bundled one)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write per-pair results and the summary as JSON here."),
+    pairs: bool = typer.Option(True, "--pairs/--summary-only", help="With --out: include the per-pair records (default) or only the summary."),
     depth: bool = typer.Option(False, "--depth/--no-depth", help="Give the registrar the image's depth (default: no)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Data root (default: next to the metadata)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N pairs."),
@@ -33,7 +34,7 @@ def eval_command(
 
     registrar = Registrar(model=model, num_threads=threads)
     report = evaluate(metadata, registrar, out_json=out, progress=not quiet, use_depth=depth, root=root, limit=limit,
-                      every=every)
+                      every=every, out_pairs=pairs)
     typer.echo(report.table())
     if out is not None:
-        typer.echo(f"per-pair results in {out}")
+        typer.echo(f"{'per-pair results' if pairs else 'summary'} in {out}")

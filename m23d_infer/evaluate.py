@@ -27,7 +27,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
@@ -79,45 +79,65 @@ class EvalReport:
     per_scene: dict[str, SummaryRow]
     mean: SummaryRow
     seconds: float = 0.0
+    model: dict[str, Any] = field(default_factory=dict)  # the model file and its provenance, when known
 
     def table(self) -> str:
         """The per-scene table in the layout of the paper's Tables I-II: one column per
         scene and a Mean column; IR / FMR / RR in %, RRE in degrees, RTE in metres."""
         cols = list(self.per_scene) + ["Mean"]
         rows_src = list(self.per_scene.values()) + [self.mean]
-        spec = [("Pairs", "pairs", lambda v: f"{v:d}"),
-                ("Inlier Ratio (%)", "ir", lambda v: _fmt(100 * v, 1)),
-                ("Feature Matching Recall (%)", "fmr", lambda v: _fmt(100 * v, 1)),
-                ("Registration Recall (%)", "rr", lambda v: _fmt(100 * v, 1)),
-                ("RRE (deg)", "rre_deg", lambda v: _fmt(v, 2)),
-                ("RTE (m)", "rte_m", lambda v: _fmt(v, 3))]
-        cells = [[f(getattr(r, attr)) for r in rows_src] for _, attr, f in spec]
-        w0 = max(len(name) for name, _, _ in spec)
-        widths = [max(len(c), *(len(cells[i][j]) for i in range(len(spec)))) for j, c in enumerate(cols)]
+        cells = [[fmt(getattr(r, attr)) for r in rows_src] for _, attr, fmt in METRIC_ROWS]
+        w0 = max(len(name) for name, _, _ in METRIC_ROWS)
+        widths = [max(len(c), *(len(cells[i][j]) for i in range(len(METRIC_ROWS)))) for j, c in enumerate(cols)]
         line = lambda first, vals: " | ".join([first.ljust(w0)] + [v.rjust(w) for v, w in zip(vals, widths)])
         out = [line("", cols), "-+-".join(["-" * w0] + ["-" * w for w in widths])]
-        out += [line(name, cells[i]) for i, (name, _, _) in enumerate(spec)]
+        out += [line(name, cells[i]) for i, (name, _, _) in enumerate(METRIC_ROWS)]
         return "\n".join(out)
 
-    def to_dict(self) -> dict:
+    def summary_dict(self) -> dict:
+        """What the report says without its per-pair records: split, model, metric thresholds,
+        per-scene rows and the mean (fractions, degrees, metres)."""
         return {
             "metadata": self.metadata,
             "use_depth": self.use_depth,
+            "model": self.model,
             "metric_config": self.metric_config.to_dict(),
             "seconds": self.seconds,
             "mean": self.mean.to_dict(),
             "per_scene": {k: v.to_dict() for k, v in self.per_scene.items()},
-            "pairs": [asdict(p) for p in self.pairs],
         }
 
-    def write_json(self, path: str | os.PathLike) -> None:
-        """Write :meth:`to_dict` as JSON (NaN/inf become null), atomically."""
-        text = json.dumps(_json_safe(self.to_dict()), indent=1, allow_nan=False)
+    def to_dict(self) -> dict:
+        return {**self.summary_dict(), "pairs": [asdict(p) for p in self.pairs]}
+
+    def write_json(self, path: str | os.PathLike, pairs: bool = True) -> None:
+        """Write :meth:`to_dict` (``pairs=False``: :meth:`summary_dict`) as JSON (NaN/inf become null), atomically."""
+        text = json.dumps(_json_safe(self.to_dict() if pairs else self.summary_dict()), indent=1, allow_nan=False)
         atomic_write_bytes(path, (text + "\n").encode())
 
 
 def _fmt(v: float, digits: int) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
+
+
+# (row name, SummaryRow attribute, cell format) of the paper's Tables I-II; "-" for NaN / missing
+METRIC_ROWS: tuple[tuple[str, str, Callable[[Any], str]], ...] = (
+    ("Pairs", "pairs", lambda v: f"{v:d}"),
+    ("Inlier Ratio (%)", "ir", lambda v: _fmt(None if v is None else 100 * v, 1)),
+    ("Feature Matching Recall (%)", "fmr", lambda v: _fmt(None if v is None else 100 * v, 1)),
+    ("Registration Recall (%)", "rr", lambda v: _fmt(None if v is None else 100 * v, 1)),
+    ("RRE (deg)", "rre_deg", lambda v: _fmt(v, 2)),
+    ("RTE (m)", "rte_m", lambda v: _fmt(v, 3)),
+)
+
+
+def model_record(registrar: Any) -> dict[str, Any]:
+    """``{"file": ..., "provenance": {...}}`` of a :class:`~m23d_infer.registrar.Registrar`'s model
+    (training data, steps, ... as exported); ``{}`` for a registrar without an m23d model."""
+    info = getattr(getattr(registrar, "graph", None), "info", None)
+    if info is None or not hasattr(info, "provenance"):
+        return {}
+    return {"file": str(getattr(info, "path", "")), "provenance": dict(info.provenance)}
 
 
 def _json_safe(x):
@@ -137,7 +157,7 @@ def _json_safe(x):
 def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_json: str | os.PathLike | None = None,
              progress: bool = True, use_depth: bool = False, root: str | os.PathLike | None = None,
              metric_config: MetricConfig = MetricConfig(), limit: int | None = None,
-             every: int = 1) -> EvalReport:
+             every: int = 1, out_pairs: bool = True) -> EvalReport:
     """Register every pair of a split and compute IR / FMR / RR / RRE / RTE.
 
     Args:
@@ -151,6 +171,7 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
         limit: evaluate only the first ``limit`` pairs (quick checks).
         every: evaluate every ``every``-th pair of the split (an even subsample over all scenes),
             applied before ``limit``.
+        out_pairs: write the per-pair records to ``out_json`` too (False: the summary only).
 
     Raises:
         DataError: the metadata is invalid, or refers to a missing file (the first one is named;
@@ -199,7 +220,8 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
                 bar.set_postfix_str(f"RR {100 * np.mean([r.registered for r in results]):.1f}%")
     per_scene, mean = aggregate([r.scene_name for r in results], [r.metrics() for r in results])
     report = EvalReport(metadata=str(metadata_path), use_depth=use_depth, metric_config=metric_config, pairs=results,
-                        per_scene=per_scene, mean=mean, seconds=time.perf_counter() - t0)
+                        per_scene=per_scene, mean=mean, seconds=time.perf_counter() - t0,
+                        model=model_record(registrar))
     if out_json is not None:
-        report.write_json(out_json)
+        report.write_json(out_json, pairs=out_pairs)
     return report

@@ -131,7 +131,18 @@ def test_evaluate_with_the_real_registrar_runs(tiny_registrar, tmp_path):
         assert p.registrar_success in (True, False) and p.num_correspondences >= 0 and 0 <= p.inlier_ratio <= 1
         assert "total" in p.timings
     assert "Mean" in rep.table()
-    assert json.loads((tmp_path / "r.json").read_text())["pairs"][0]["timings"]
+    written = json.loads((tmp_path / "r.json").read_text())
+    assert written["pairs"][0]["timings"]
+    # the results name the model they came from, with its exported provenance
+    assert written["model"]["file"] == str(tiny_registrar.graph.info.path)
+    assert written["model"]["provenance"] == json.loads(json.dumps(tiny_registrar.graph.info.provenance))
+
+
+def test_evaluate_summary_only_json(split, tmp_path):
+    rep = evaluate(split, StubRegistrar(split), out_json=tmp_path / "s.json", progress=False, out_pairs=False)
+    written = json.loads((tmp_path / "s.json").read_text())
+    assert "pairs" not in written and written["model"] == {}  # a stub registrar has no m23d model
+    assert written["mean"]["pairs"] == rep.mean.pairs and set(written["per_scene"]) == set(rep.per_scene)
 
 
 def test_evaluate_every_kth_pair(split):

@@ -13,6 +13,12 @@ def text_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join([line(head), "-+-".join("-" * w for w in widths)] + [line(r) for r in rows])
 
 
+def markdown_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A Markdown table: the header, a ``---`` rule, one line per row (cells unpadded)."""
+    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
 def write_results(results: dict, out: str | Path, table: str) -> None:
     """Write ``results`` as JSON to ``out`` (folders created), then print ``table`` and where the JSON went."""
     out = Path(out)

@@ -12,18 +12,20 @@ The numbers are the ones ``m23d eval`` computed; nothing is re-evaluated.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
 from typing import Sequence
 
+from m23d.bench.report import markdown_table
 from m23d_infer.errors import DataError
 from m23d_infer.evaluate import METRIC_ROWS
 from m23d_infer.metrics import SummaryRow
 
 __all__ = ["load_results", "model_steps", "mean_table", "per_scene_table", "main"]
 
-_SUMMARY_FIELDS = ("pairs", "ir", "fmr", "rr", "rre_deg", "rte_m")
+_SUMMARY_FIELDS = tuple(f.name for f in dataclasses.fields(SummaryRow))
 
 
 def _row(d: dict, where: str) -> SummaryRow:
@@ -60,11 +62,6 @@ def model_steps(model: dict) -> int | None:
     return int(steps) if steps is not None else None
 
 
-def _markdown(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
-
-
 _MEAN_COLUMNS = [(name.replace("(deg)", "(°)"), attr, fmt) for name, attr, fmt in METRIC_ROWS if attr != "pairs"]
 
 
@@ -76,14 +73,14 @@ def mean_table(rows: Sequence[tuple[str, dict]]) -> str:
         steps = model_steps(res["model"])
         body.append([label, "–" if steps is None else f"{steps:,}"]
                     + [fmt(getattr(res["mean"], attr)) for _, attr, fmt in _MEAN_COLUMNS])
-    return _markdown(head, body)
+    return markdown_table(head, body)
 
 
 def per_scene_table(res: dict) -> str:
     """The per-scene table of one results file (scenes as columns, then Mean), in Markdown."""
     cols = list(res["per_scene"]) + ["Mean"]
     src = list(res["per_scene"].values()) + [res["mean"]]
-    return _markdown([""] + cols, [[name] + [fmt(getattr(r, attr)) for r in src] for name, attr, fmt in METRIC_ROWS])
+    return markdown_table([""] + cols, [[name] + [fmt(getattr(r, attr)) for r in src] for name, attr, fmt in METRIC_ROWS])
 
 
 def _parse_row(arg: str) -> tuple[str, Path]:

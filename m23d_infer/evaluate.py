@@ -33,6 +33,7 @@ import numpy as np
 
 from m23d_infer.dataset import atomic_write_bytes, check_files, load_pair, metadata_root, read_metadata, subsample
 from m23d_infer.errors import DataError, M23DError
+from m23d_infer.graph import ModelInfo
 from m23d_infer.metrics import MetricConfig, PairMetrics, SummaryRow, aggregate, pair_metrics
 from m23d_infer.progress import progress_bar
 
@@ -121,11 +122,15 @@ def _fmt(v: float, digits: int) -> str:
 
 
 # (row name, SummaryRow attribute, cell format) of the paper's Tables I-II; "-" for NaN / missing
+def _pct(v: float | None) -> str:
+    return _fmt(None if v is None else 100 * v, 1)
+
+
 METRIC_ROWS: tuple[tuple[str, str, Callable[[Any], str]], ...] = (
     ("Pairs", "pairs", lambda v: f"{v:d}"),
-    ("Inlier Ratio (%)", "ir", lambda v: _fmt(None if v is None else 100 * v, 1)),
-    ("Feature Matching Recall (%)", "fmr", lambda v: _fmt(None if v is None else 100 * v, 1)),
-    ("Registration Recall (%)", "rr", lambda v: _fmt(None if v is None else 100 * v, 1)),
+    ("Inlier Ratio (%)", "ir", _pct),
+    ("Feature Matching Recall (%)", "fmr", _pct),
+    ("Registration Recall (%)", "rr", _pct),
     ("RRE (deg)", "rre_deg", lambda v: _fmt(v, 2)),
     ("RTE (m)", "rte_m", lambda v: _fmt(v, 3)),
 )
@@ -135,9 +140,9 @@ def model_record(registrar: Any) -> dict[str, Any]:
     """``{"file": ..., "provenance": {...}}`` of a :class:`~m23d_infer.registrar.Registrar`'s model
     (training data, steps, ... as exported); ``{}`` for a registrar without an m23d model."""
     info = getattr(getattr(registrar, "graph", None), "info", None)
-    if info is None or not hasattr(info, "provenance"):
+    if not isinstance(info, ModelInfo):
         return {}
-    return {"file": str(getattr(info, "path", "")), "provenance": dict(info.provenance)}
+    return {"file": str(info.path), "provenance": dict(info.provenance)}
 
 
 def _json_safe(x):

@@ -269,22 +269,10 @@ def format_table(rows: Sequence[dict], title: str = "") -> str:
 
 
 def write_model(src, dst, rule: Rule) -> Path:
-    """Copy an m23d ONNX model with the rule's thresholds in its metadata config."""
-    import onnx
+    """Copy an m23d ONNX model with the rule's thresholds in its metadata config (and provenance)."""
+    from m23d.export.metadata import copy_with_matching
 
-    from m23d_infer import graph_io
-    from m23d_infer.config import MatcherConfig
-
-    m = onnx.load(str(src))
-    props = {p.key: p for p in m.metadata_props}
-    if graph_io.META_CONFIG not in props:
-        raise ValueError(f"{src} has no m23d config metadata")
-    cfg = MatcherConfig.from_json(props[graph_io.META_CONFIG].value)
-    matching = cfg.matching.__class__(**{**asdict(cfg.matching), **asdict(rule)})
-    props[graph_io.META_CONFIG].value = cfg.replace(matching=matching).to_json()
-    dst = Path(dst)
-    onnx.save(m, str(dst))
-    return dst
+    return copy_with_matching(src, dst, asdict(rule))
 
 
 # --------------------------------------------------------------------------- command line

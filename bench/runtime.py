@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from m23d.bench.report import write_results
+from m23d.bench.report import markdown_table, write_results
 
 HERE = Path(__file__).resolve().parent
 STAGES = ("image", "voxel", "pyramid", "partition", "graph", "coarse", "fine", "pnp", "total")
@@ -241,7 +241,7 @@ def run_grid(args) -> dict:
 def format_table(results: dict) -> str:
     ms = lambda s: f"{1000 * s['median']:.0f}"  # noqa: E731
     head = ["config", "size", "pts", "thr", "spin", *STAGES, "outside%", "GFLOP", "GFLOP/s", "%ceil", "eager/ort", "RSS MiB"]
-    rows = [head]
+    rows = []
     for c in results["cases"]:
         st = c["runtime"]["stages"]
         outside = 1 - st["graph"]["median"] / st["total"]["median"]
@@ -253,11 +253,8 @@ def format_table(results: dict) -> str:
             f"{c['compare']['eager_over_ort']:.2f}" if "compare" in c else "-",
             f"{c['runtime']['peak_rss_mib']:.0f}",
         ])
-    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
-    lines = ["| " + " | ".join(x.rjust(wd) for x, wd in zip(r, widths)) + " |" for r in rows]
-    lines.insert(1, "|" + "|".join("-" * (wd + 2) for wd in widths) + "|")
     ceil = ", ".join(f"{t} thr: {v['gflops_per_s']:.0f} GFLOP/s" for t, v in results["ceiling"].items())
-    return "\n".join(lines) + f"\n\nstage times in ms (median of {results['runs']} runs); matmul ceiling: {ceil}"
+    return markdown_table(head, rows, align=True) + f"\n\nstage times in ms (median of {results['runs']} runs); matmul ceiling: {ceil}"
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -18,7 +18,7 @@ import sys
 import time
 
 from m23d.bench.report import text_table, write_results
-from m23d_infer.errors import ConfigError
+from m23d_infer.config import parse_matching_settings
 
 
 class _CachedGraph:
@@ -38,32 +38,11 @@ class _CachedGraph:
         return self.cache[key]
 
 
-def parse_settings(items: list[str]) -> dict[str, list]:
-    """``["coarse_topk=2,3", ...]`` -> {"coarse_topk": [2, 3], ...}, typed like the MatchingConfig field."""
-    from m23d_infer.config import MatchingConfig
-
-    fields = {f.name for f in dataclasses.fields(MatchingConfig)}
-    defaults = MatchingConfig()
-    grid = {}
-    for item in items:
-        name, sep, values = item.partition("=")
-        if not sep or name not in fields:
-            raise ConfigError(f"--set {item!r}: expected FIELD=v1,v2 with FIELD one of {sorted(fields)}")
-        kind = type(getattr(defaults, name))
-        try:
-            grid[name] = [kind(v) for v in values.split(",") if v]
-        except ValueError:
-            raise ConfigError(f"--set {item!r}: {name} takes {kind.__name__} values") from None
-        if not grid[name]:
-            raise ConfigError(f"--set {item!r}: no values")
-    return grid
-
-
 def run(args) -> dict:
     from m23d_infer import Registrar
     from m23d_infer.evaluate import evaluate
 
-    grid = parse_settings(args.set)
+    grid = parse_matching_settings(args.set)
     reg = Registrar(args.model, num_threads=args.threads)
     reg.graph = _CachedGraph(reg.graph)
     base = reg.config
@@ -72,7 +51,7 @@ def run(args) -> dict:
     combos = list(itertools.product(*(grid[n] for n in names))) or [()]
     for i, values in enumerate(combos):
         setting = dict(zip(names, values))
-        reg.config = base.replace(matching=dataclasses.replace(base.matching, **setting))
+        reg.config = base.with_matching(**setting)
         t0 = time.perf_counter()
         report = evaluate(args.val, reg, every=args.every, limit=args.limit, progress=(i == 0))
         rows.append({"setting": setting, "mean": report.mean.to_dict(), "seconds": time.perf_counter() - t0,

@@ -6,7 +6,7 @@ runtime commands work without it.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -14,7 +14,10 @@ from m23d.cli.common import user_errors
 
 
 def export(
-    ckpt: Path = typer.Argument(..., help="Checkpoint written by training (m23d.models.save_checkpoint)."),
+    ckpt: Path = typer.Argument(
+        ..., help="Checkpoint written by training (m23d.models.save_checkpoint), or an m23d .onnx model to copy "
+        "with new --set matching settings (metadata only, no re-export)."
+    ),
     output: Path = typer.Option(Path("model.onnx"), "-o", "--output", help="ONNX file to write."),
     verify: bool = typer.Option(
         True, "--verify/--no-verify", help="Compare ONNX Runtime with PyTorch at two image and two cloud sizes."
@@ -23,18 +26,36 @@ def export(
     exporter: Optional[str] = typer.Option(
         None, "--exporter", help="'torchscript' (default) or 'dynamo'.", show_default=False
     ),
+    settings: Optional[List[str]] = typer.Option(
+        None, "--set", metavar="FIELD=VALUE",
+        help="A runtime matching setting (MatchingConfig field, e.g. fine_topk=2 from bench/tune_matching.py) to "
+        "store instead of the checkpoint's; repeatable.", show_default=False,
+    ),
 ) -> None:
     """Export a matcher checkpoint to ONNX with m23d metadata; print the verification table."""
-    from m23d_infer.errors import M23DError
+    from m23d_infer.config import parse_matching_settings
+    from m23d_infer.errors import ConfigError, M23DError
 
     try:
-        from m23d.export import export_checkpoint
+        from m23d.export import copy_with_matching, export_checkpoint
     except ImportError as exc:  # torch/onnx missing
         typer.echo(f"error: `m23d export` needs torch and onnx (pip install 'm23d[export]'): {exc}", err=True)
         raise typer.Exit(2) from None
     try:
+        matching = {}
+        for name, values in parse_matching_settings(settings or []).items():
+            if len(values) != 1:
+                raise ConfigError(f"--set {name}: give one value (a grid of values is for bench/tune_matching.py)")
+            matching[name] = values[0]
+        if ckpt.suffix == ".onnx":
+            if not matching:
+                raise ConfigError(f"{ckpt} is already an ONNX model: give --set FIELD=VALUE to copy it with new settings")
+            copy_with_matching(ckpt, output, matching)
+            typer.echo(f"wrote {output}: {ckpt.name} with " + ", ".join(f"{k}={v}" for k, v in matching.items()))
+            return
         report = export_checkpoint(
-            ckpt, output, verify=verify, opset=opset, exporter=exporter, log=lambda m: typer.echo(m, err=True)
+            ckpt, output, verify=verify, opset=opset, exporter=exporter, log=lambda m: typer.echo(m, err=True),
+            matching=matching,
         )
     except M23DError as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__

@@ -1,5 +1,5 @@
 """torch -> ONNX export of the M23D matcher, with m23d metadata and verification."""
-from .metadata import build_metadata, read_metadata, set_metadata
+from .metadata import build_metadata, copy_with_matching, read_metadata, set_metadata
 from .onnx_export import (
     DEFAULT_EXPORTER,
     DEFAULT_TOLERANCE,
@@ -20,6 +20,7 @@ __all__ = [
     "VerifyCase",
     "VerifyRow",
     "build_metadata",
+    "copy_with_matching",
     "default_verify_cases",
     "export_checkpoint",
     "export_matcher",

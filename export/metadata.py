@@ -14,6 +14,8 @@ Human-readable keys, all derived from the config (never read back; the config wi
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from m23d_infer import graph_io
@@ -77,3 +79,27 @@ def set_metadata(model, metadata: Mapping[str, str]) -> None:
 def read_metadata(model) -> dict[str, str]:
     """metadata_props of an ``onnx.ModelProto`` as a dict."""
     return {p.key: p.value for p in model.metadata_props}
+
+
+def copy_with_matching(src: str | os.PathLike, dst: str | os.PathLike, matching: Mapping[str, Any]) -> Path:
+    """Copy an m23d ONNX model with ``matching`` replacing fields of its ``MatchingConfig``.
+
+    Only the metadata changes (the runtime-only matching/PnP/acceptance settings; the graph and its
+    weights are the same bytes). The replaced fields are added to the provenance's
+    ``matching_overrides``. Raises ModelFormatError (not an m23d model) or ConfigError (unknown field).
+    """
+    import onnx
+
+    from m23d_infer.graph import read_model_info
+
+    info = read_model_info(src)
+    cfg = info.config.with_matching(**matching)
+    provenance = dict(info.provenance)
+    provenance["matching_overrides"] = {**provenance.get("matching_overrides", {}), **matching}
+    model = onnx.load(str(src))
+    set_metadata(model, build_metadata(cfg, info.neighbor_limits, provenance))
+    dst = Path(dst)
+    tmp = dst.with_name(dst.name + ".tmp")
+    onnx.save(model, str(tmp))
+    os.replace(tmp, dst)
+    return dst

@@ -33,7 +33,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -432,23 +432,33 @@ def export_checkpoint(
     tolerance: float = DEFAULT_TOLERANCE,
     cases: Sequence[VerifyCase] | None = None,
     log: Callable[[str], None] | None = None,
+    matching: Mapping[str, Any] | None = None,
 ) -> ExportReport:
     """Export a checkpoint (``m23d.models.save_checkpoint``) to ONNX; see :func:`export_matcher`.
 
     The checkpoint's config, neighbour limits and provenance go into the metadata
-    (plus the checkpoint's file name). Raises the checkpoint loader's
-    ModelFormatError/ConfigError/InputFileError, or ExportError.
+    (plus the checkpoint's file name). ``matching`` replaces fields of the config's
+    ``MatchingConfig`` (runtime-only settings such as ``fine_topk``, e.g. from
+    ``bench/tune_matching.py``; the weights do not depend on them); the replaced fields are
+    recorded in the provenance as ``matching_overrides``. Raises the checkpoint loader's
+    ModelFormatError/ConfigError/InputFileError, ConfigError for an unknown matching field, or
+    ExportError.
     """
     ckpt = load_checkpoint(ckpt_path)
+    cfg, matcher = ckpt.config, ckpt.matcher
     provenance = dict(ckpt.provenance)
     provenance.setdefault("checkpoint", Path(ckpt_path).name)
     if "validation" not in provenance:
         last_val = _last_validation(Path(ckpt_path), provenance.get("steps"))
         if last_val is not None:
             provenance["validation"] = last_val
+    if matching:
+        cfg = cfg.with_matching(**matching)
+        matcher.cfg = cfg  # the matching settings are not part of the graph
+        provenance["matching_overrides"] = dict(matching)
     return export_matcher(
-        ckpt.matcher,
-        ckpt.config,
+        matcher,
+        cfg,
         ckpt.neighbor_limits,
         out_path,
         provenance,

@@ -173,6 +173,37 @@ class MatcherConfig:
     def replace(self, **changes: Any) -> "MatcherConfig":
         return dataclasses.replace(self, **changes)
 
+    def with_matching(self, **changes: Any) -> "MatcherConfig":
+        """This config with fields of its :class:`MatchingConfig` replaced (ConfigError for an unknown field)."""
+        known = sorted(f.name for f in dataclasses.fields(MatchingConfig))
+        unknown = sorted(set(changes) - set(known))
+        if unknown:
+            raise ConfigError(f"unknown matching settings {unknown}; MatchingConfig has {known}")
+        return dataclasses.replace(self, matching=dataclasses.replace(self.matching, **changes))
+
+
+def parse_matching_settings(items: list[str] | tuple[str, ...]) -> dict[str, list]:
+    """``["coarse_topk=2,3", "fine_min_score=0.7"]`` -> ``{"coarse_topk": [2, 3], "fine_min_score": [0.7]}``.
+
+    Values are typed like the :class:`MatchingConfig` field (int, float or str), in the order given.
+    Raises ConfigError for an unknown field, a missing ``=``, no values or a value of the wrong type.
+    """
+    fields = {f.name for f in dataclasses.fields(MatchingConfig)}
+    defaults = MatchingConfig()
+    settings: dict[str, list] = {}
+    for item in items:
+        name, sep, values = str(item).partition("=")
+        if not sep or name not in fields:
+            raise ConfigError(f"{item!r}: expected FIELD=VALUE[,VALUE...] with FIELD one of {sorted(fields)}")
+        kind = type(getattr(defaults, name))
+        try:
+            settings[name] = [kind(v) for v in values.split(",") if v]
+        except ValueError:
+            raise ConfigError(f"{item!r}: {name} takes {kind.__name__} values") from None
+        if not settings[name]:
+            raise ConfigError(f"{item!r}: no value for {name}")
+    return settings
+
 
 def _lcm(a: int, b: int) -> int:
     import math

@@ -10,8 +10,9 @@ pytest.importorskip("onnxruntime")
 
 from m23d_infer import graph_io
 from m23d_infer.config import FORMAT_VERSION, MatcherConfig, small_config, tiny_config
-from m23d_infer.errors import ExportError
+from m23d_infer.errors import ConfigError, ExportError
 from m23d_infer.graph import read_model_info
+from foreign_onnx import write_identity_onnx
 
 from m23d.export import VerifyCase, build_metadata, export_checkpoint, export_matcher, relative_error
 from m23d.models import build_matcher, save_checkpoint
@@ -124,6 +125,61 @@ def test_cli_export(tiny_ckpt, tmp_path):
     res = runner.invoke(app, ["export", str(tmp_path / "missing.pt"), "--no-verify"])
     assert res.exit_code == 2
     assert "does not exist" in res.output and "Traceback" not in res.output
+
+
+def test_cli_export_stores_matching_settings(tiny_ckpt, tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from m23d.cli.export_cmd import export
+
+    app = typer.Typer()
+    app.command()(export)
+    app.command("noop")(lambda: None)
+    runner = CliRunner()
+    out = tmp_path / "tuned.onnx"
+    res = runner.invoke(app, ["export", str(tiny_ckpt), "-o", str(out), "--no-verify",
+                              "--set", "fine_topk=2", "--set", "pnp_reprojection_px=6.5"])
+    assert res.exit_code == 0, res.output
+    info = read_model_info(out)
+    base = tiny_config().matching
+    assert (info.config.matching.fine_topk, info.config.matching.pnp_reprojection_px) == (2, 6.5)
+    assert info.config.matching.coarse_topk == base.coarse_topk  # the others are the checkpoint's
+    assert info.provenance["matching_overrides"] == {"fine_topk": 2, "pnp_reprojection_px": 6.5}
+    for bad, message in ((["--set", "fine_top=2"], "FIELD=VALUE"), (["--set", "fine_topk=1,2"], "one value"),
+                         (["--set", "fine_topk=x"], "int values")):
+        res = runner.invoke(app, ["export", str(tiny_ckpt), "-o", str(tmp_path / "bad.onnx"), "--no-verify", *bad])
+        assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, res.output
+        assert not (tmp_path / "bad.onnx").exists()
+
+    # an ONNX input is copied with the new settings: same graph bytes, overrides accumulate
+    copy = tmp_path / "retuned.onnx"
+    res = runner.invoke(app, ["export", str(out), "-o", str(copy), "--set", "min_inliers=12"])
+    assert res.exit_code == 0, res.output
+    info2 = read_model_info(copy)
+    assert (info2.config.matching.min_inliers, info2.config.matching.fine_topk) == (12, 2)
+    assert info2.provenance["matching_overrides"] == {"fine_topk": 2, "pnp_reprojection_px": 6.5, "min_inliers": 12}
+    assert info2.neighbor_limits == info.neighbor_limits
+    assert onnx.load(str(copy)).graph == onnx.load(str(out)).graph
+    res = runner.invoke(app, ["export", str(out), "-o", str(tmp_path / "same.onnx")])
+    assert res.exit_code == 2 and "--set" in res.output and not (tmp_path / "same.onnx").exists()
+
+
+def test_copy_with_matching_refuses_other_models(tmp_path):
+    from m23d.export import copy_with_matching
+    from m23d_infer.errors import ModelFormatError
+
+    other = write_identity_onnx(tmp_path / "other.onnx")
+    with pytest.raises(ModelFormatError, match="without m23d metadata"):
+        copy_with_matching(other, tmp_path / "copy.onnx", {"fine_topk": 2})
+    assert not (tmp_path / "copy.onnx").exists()
+
+
+def test_with_matching_refuses_unknown_fields():
+    cfg = tiny_config().with_matching(coarse_topk=5)
+    assert cfg.matching.coarse_topk == 5 and cfg.points == tiny_config().points
+    with pytest.raises(ConfigError, match="coarse_top"):
+        tiny_config().with_matching(coarse_top=5)
 
 
 def test_identity_of_initializer_is_inlined():

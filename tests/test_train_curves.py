@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from m23d.train.curves import COLOURS, draw_curves, main, run_series
+from m23d.train.curves import COLOURS, LEGEND_HEIGHT, draw_curves, main, run_series
 from m23d_infer.errors import DataError
 
 
@@ -37,9 +37,10 @@ def test_a_fine_tuned_run_continues_at_its_init_step(tmp_path):
 def test_picture_has_one_colour_per_run(tmp_path):
     runs = [_run(tmp_path / "a", 0.001), _run(tmp_path / "b", 0.002)]
     pic = draw_curves(runs, ["a", "b"], smooth=5, panel_size=(300, 200))
-    assert pic.shape == (200, 900, 3) and pic.dtype == np.uint8
+    assert pic.shape == (200 + LEGEND_HEIGHT, 900, 3) and pic.dtype == np.uint8
     for colour in COLOURS[:2]:
         assert (np.abs(pic.astype(int) - colour).sum(-1) == 0).sum() > 100
+        assert (np.abs(pic[200:].astype(int) - colour).sum(-1) == 0).sum() > 20  # in the legend row
     out = tmp_path / "c.png"
     main([str(runs[0]), str(runs[1]), "-o", str(out)])
     assert out.is_file()

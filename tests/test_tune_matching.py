@@ -3,18 +3,19 @@ import json
 
 import pytest
 
-from m23d.bench.tune_matching import format_table, main, parse_settings
+from m23d.bench.tune_matching import format_table, main
 from m23d.data.benchmark import BenchmarkRecipe, build_benchmark
+from m23d_infer.config import parse_matching_settings
 from m23d_infer.errors import ConfigError
 from m23d_infer.graph import MatcherGraph
 
 
 def test_parse_settings_types_values_and_refuses_unknown_fields():
-    assert parse_settings(["coarse_topk=2,3", "pnp_reprojection_px=4,8.5"]) == {
+    assert parse_matching_settings(["coarse_topk=2,3", "pnp_reprojection_px=4,8.5"]) == {
         "coarse_topk": [2, 3], "pnp_reprojection_px": [4.0, 8.5]}
     for bad in (["coarse_top=2"], ["coarse_topk"], ["coarse_topk=a"], ["coarse_topk="]):
         with pytest.raises(ConfigError):
-            parse_settings(bad)
+            parse_matching_settings(bad)
 
 
 def test_tune_grid_runs_the_graph_once_per_pair(tiny_model_path, tmp_path, monkeypatch):

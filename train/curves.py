@@ -18,6 +18,8 @@ from m23d_infer.errors import DataError
 #: BGR line colours, one per run (cycled).
 COLOURS = ((200, 90, 30), (40, 130, 240), (60, 170, 60), (160, 60, 170), (30, 30, 200), (120, 120, 120))
 PANELS = (("L_coarse", "coarse loss"), ("L_fine", "fine loss"), ("IR", "val IR (%)"))
+#: Height (px) of the legend row under the panels.
+LEGEND_HEIGHT = 30
 
 
 def _read_jsonl(path: Path) -> list[dict]:
@@ -58,7 +60,7 @@ def run_series(run: str | Path, smooth: int) -> dict[str, tuple[np.ndarray, np.n
     return out
 
 
-def _panel(canvas, box, series, names, title):
+def _panel(canvas, box, series, title):
     import cv2
 
     x0, y0, w, h = box
@@ -87,7 +89,7 @@ def _panel(canvas, box, series, names, title):
         cv2.line(canvas, (x, py0 + ph), (x, py0 + ph + 4), (0, 0, 0), 1)
         cv2.putText(canvas, f"{t:.0f}", (x - 14, py0 + ph + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1,
                     cv2.LINE_AA)
-    for k, ((sx, sy), name) in enumerate(zip(series, names)):
+    for k, (sx, sy) in enumerate(series):
         colour = COLOURS[k % len(COLOURS)]
         ok = np.isfinite(sy)
         line = np.array([to_px(a, b) for a, b in zip(sx[ok], sy[ok])], np.int32)
@@ -95,20 +97,33 @@ def _panel(canvas, box, series, names, title):
             cv2.polylines(canvas, [line.reshape(-1, 1, 2)], False, colour, 2, cv2.LINE_AA)
         elif len(line) == 1:
             cv2.circle(canvas, tuple(int(v) for v in line[0]), 3, colour, -1)
-        cv2.putText(canvas, name, (px0 + pw - 150, py0 + 18 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1,
-                    cv2.LINE_AA)
+
+
+def _legend(canvas, y: int, names: list[str]) -> None:
+    """One row under the panels: a line in each run's colour and its name (never over the curves)."""
+    import cv2
+
+    x = 60
+    for k, name in enumerate(names):
+        colour = COLOURS[k % len(COLOURS)]
+        cv2.line(canvas, (x, y), (x + 24, y), colour, 3, cv2.LINE_AA)
+        cv2.putText(canvas, name, (x + 30, y + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+        (tw, _), _ = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        x += 30 + tw + 28
 
 
 def draw_curves(runs: list[str | Path], names: list[str] | None = None, smooth: int = 250,
                 panel_size: tuple[int, int] = (420, 300)) -> np.ndarray:
-    """(H, W, 3) uint8 BGR picture of the runs' curves, the panels side by side."""
+    """(H + LEGEND_HEIGHT, 3 W, 3) uint8 BGR picture of the runs' curves: the panels (W x H each) side by
+    side, one legend row under them."""
     names = names or [Path(r).name for r in runs]
     data = [run_series(r, smooth) for r in runs]
     w, h = panel_size
-    canvas = np.full((h, w * len(PANELS), 3), 255, np.uint8)
+    canvas = np.full((h + LEGEND_HEIGHT, w * len(PANELS), 3), 255, np.uint8)
     for i, (key, title) in enumerate(PANELS):
         label = title + (f" (mean of {smooth} steps)" if key != "IR" else "")
-        _panel(canvas, (i * w, 0, w, h), [d[key] for d in data], names, label)
+        _panel(canvas, (i * w, 0, w, h), [d[key] for d in data], label)
+    _legend(canvas, h + LEGEND_HEIGHT // 2, names)
     return canvas
 
 

@@ -6,9 +6,14 @@ from pathlib import Path
 from typing import Sequence
 
 
+def _column_widths(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[int]:
+    """Length of each column's widest cell, header included."""
+    return [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(head)]
+
+
 def text_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     """Columns right-aligned to their widest cell, separated by ' | ', a rule under the header."""
-    widths = [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(head)]
+    widths = _column_widths(head, rows)
     line = lambda cells: " | ".join(c.rjust(w) for c, w in zip(cells, widths))  # noqa: E731
     return "\n".join([line(head), "-+-".join("-" * w for w in widths)] + [line(r) for r in rows])
 
@@ -19,7 +24,7 @@ def markdown_table(head: Sequence[str], rows: Sequence[Sequence[str]], align: bo
     if not align:
         lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
         return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
-    widths = [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(head)]
+    widths = _column_widths(head, rows)
     line = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
     return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|"] + [line(r) for r in rows])
 

@@ -90,6 +90,7 @@ def copy_with_matching(src: str | os.PathLike, dst: str | os.PathLike, matching:
     """
     import onnx
 
+    from m23d_infer.dataset import atomic_write_bytes
     from m23d_infer.graph import read_model_info
 
     info = read_model_info(src)
@@ -98,8 +99,5 @@ def copy_with_matching(src: str | os.PathLike, dst: str | os.PathLike, matching:
     provenance["matching_overrides"] = {**provenance.get("matching_overrides", {}), **matching}
     model = onnx.load(str(src))
     set_metadata(model, build_metadata(cfg, info.neighbor_limits, provenance))
-    dst = Path(dst)
-    tmp = dst.with_name(dst.name + ".tmp")
-    onnx.save(model, str(tmp))
-    os.replace(tmp, dst)
-    return dst
+    atomic_write_bytes(dst, model.SerializeToString())
+    return Path(dst)

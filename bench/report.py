@@ -1,32 +1,12 @@
-"""Shared output of the benchmark scripts: a right-aligned text table, and the JSON + table ending of a run."""
+"""Shared output of the benchmark scripts: the JSON + table ending of a run, and the runtime's table writers."""
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Sequence
 
+from m23d_infer.tables import markdown_table, text_table
 
-def _column_widths(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[int]:
-    """Length of each column's widest cell, header included."""
-    return [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(head)]
-
-
-def text_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    """Columns right-aligned to their widest cell, separated by ' | ', a rule under the header."""
-    widths = _column_widths(head, rows)
-    line = lambda cells: " | ".join(c.rjust(w) for c, w in zip(cells, widths))  # noqa: E731
-    return "\n".join([line(head), "-+-".join("-" * w for w in widths)] + [line(r) for r in rows])
-
-
-def markdown_table(head: Sequence[str], rows: Sequence[Sequence[str]], align: bool = False) -> str:
-    """A Markdown table: the header, a ``---`` rule, one line per row; cells unpadded, or with ``align``
-    right-aligned to their column's widest cell (readable as plain text too)."""
-    if not align:
-        lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
-        return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
-    widths = _column_widths(head, rows)
-    line = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
-    return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|"] + [line(r) for r in rows])
+__all__ = ["markdown_table", "text_table", "write_results"]
 
 
 def write_results(results: dict, out: str | Path, table: str) -> None:

@@ -36,6 +36,7 @@ from m23d_infer.errors import DataError, M23DError
 from m23d_infer.graph import ModelInfo
 from m23d_infer.metrics import MetricConfig, PairMetrics, SummaryRow, aggregate, pair_metrics
 from m23d_infer.progress import progress_bar
+from m23d_infer.tables import text_table
 
 
 class RegistrarLike(Protocol):
@@ -87,13 +88,8 @@ class EvalReport:
         scene and a Mean column; IR / FMR / RR in %, RRE in degrees, RTE in metres."""
         cols = list(self.per_scene) + ["Mean"]
         rows_src = list(self.per_scene.values()) + [self.mean]
-        cells = [[fmt(getattr(r, attr)) for r in rows_src] for _, attr, fmt in METRIC_ROWS]
-        w0 = max(len(name) for name, _, _ in METRIC_ROWS)
-        widths = [max(len(c), *(len(cells[i][j]) for i in range(len(METRIC_ROWS)))) for j, c in enumerate(cols)]
-        line = lambda first, vals: " | ".join([first.ljust(w0)] + [v.rjust(w) for v, w in zip(vals, widths)])
-        out = [line("", cols), "-+-".join(["-" * w0] + ["-" * w for w in widths])]
-        out += [line(name, cells[i]) for i, (name, _, _) in enumerate(METRIC_ROWS)]
-        return "\n".join(out)
+        rows = [[name] + [fmt(getattr(r, attr)) for r in rows_src] for name, attr, fmt in METRIC_ROWS]
+        return text_table([""] + cols, rows, left_columns=1)
 
     def summary_dict(self) -> dict:
         """What the report says without its per-pair records: split, model, metric thresholds,

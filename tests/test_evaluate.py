@@ -79,6 +79,8 @@ def test_evaluate_end_to_end_with_a_near_gt_stub(split, tmp_path):
     table = rep.table()
     for s in ("Inlier Ratio", "Feature Matching Recall", "Registration Recall", "RRE", "RTE", "Mean", *rep.per_scene):
         assert s in table
+    lines = table.splitlines()  # metric names left-aligned, every line as wide as the header
+    assert lines[2].startswith("Pairs ") and len({len(x) for x in lines}) == 1
     js = json.loads((tmp_path / "r.json").read_text())
     assert len(js["pairs"]) == n and js["mean"]["rr"] == 1.0
     assert {"rmse", "inlier_ratio", "rre_deg", "rte_m", "timings", "seconds"} <= set(js["pairs"][0])

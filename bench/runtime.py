@@ -26,9 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from m23d.bench.report import markdown_table, write_results
+from m23d_infer.result import POSTPROCESS_STAGES, PREPROCESS_STAGES
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("image", "voxel", "pyramid", "partition", "graph", "coarse", "fine", "pnp", "total")
+STAGES = PREPROCESS_STAGES + ("graph",) + POSTPROCESS_STAGES + ("total",)
 
 
 def _stats(values) -> dict:

@@ -105,6 +105,14 @@ class MatchingConfig:
     pnp_confidence: float = 0.99999
     pnp_method: str = "usac_magsac"  # see m23d_infer.postprocess.pnp
     min_correspondences: int = 4  # fewer -> registration fails
+    # Pose-guided refinement after PnP (m23d_infer.postprocess.refine): re-match every visible point
+    # within a radius (px) of its projection and re-fit, the radius shrinking by refine_shrink from
+    # refine_radius_px to refine_min_radius_px; inliers of a fit lie within refine_inlier_factor x radius.
+    # refine_radius_px = 0 switches it off.
+    refine_radius_px: float = 12.0
+    refine_min_radius_px: float = 3.0
+    refine_shrink: float = 0.7
+    refine_inlier_factor: float = 0.7
     # Acceptance rule (see Registration.success), from bench/calibrate_acceptance.py on synth-v1 val
     # (every 6th pair) with the 12k-step `lite` srlm model: mismatched pairs (image of one scene, cloud
     # of another) reached inlier ratios up to 0.267 and 48 inliers, so the ratio bound is 0.3 (0 % of

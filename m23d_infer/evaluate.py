@@ -133,12 +133,14 @@ METRIC_ROWS: tuple[tuple[str, str, Callable[[Any], str]], ...] = (
 
 
 def model_record(registrar: Any) -> dict[str, Any]:
-    """``{"file": ..., "provenance": {...}}`` of a :class:`~m23d_infer.registrar.Registrar`'s model
-    (training data, steps, ... as exported); ``{}`` for a registrar without an m23d model."""
+    """``{"file": ..., "provenance": {...}, "matching": {...}}`` of a :class:`~m23d_infer.registrar.Registrar`:
+    its model (training data, steps, ... as exported) and the matching/PnP/refinement settings it
+    applied (``MatchingConfig``); ``{}`` for a registrar without an m23d model."""
     info = getattr(getattr(registrar, "graph", None), "info", None)
     if not isinstance(info, ModelInfo):
         return {}
-    return {"file": str(info.path), "provenance": dict(info.provenance)}
+    config = getattr(registrar, "config", info.config)
+    return {"file": str(info.path), "provenance": dict(info.provenance), "matching": asdict(config.matching)}
 
 
 def _json_safe(x):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -12,7 +13,8 @@ import numpy as np
 from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
 from m23d_infer.postprocess.matching import coarse_match, fine_match
-from m23d_infer.postprocess.pnp import solve_pnp
+from m23d_infer.postprocess.pnp import PnPResult, reprojection_errors, solve_pnp
+from m23d_infer.postprocess.refine import refine_pose
 from m23d_infer.preprocess.image import prepare_image
 from m23d_infer.preprocess.patches import image_node_valid, image_patches, partition_points
 from m23d_infer.preprocess.pyramid import build_point_pyramid, voxel_downsample
@@ -22,7 +24,7 @@ from m23d_infer.preprocess.validate import (
     validate_cloud,
     validate_distortion,
 )
-from m23d_infer.result import Registration
+from m23d_infer.result import POSTPROCESS_STAGES, PREPROCESS_STAGES, Registration
 
 #: Default cap on stage-0 points after voxelisation (bounded memory and time).
 #: Everything after voxelisation (pyramid, graph, matching) is bounded by it; the input
@@ -180,6 +182,8 @@ class Registrar:
         matched_points = pyramid.points[0][fine.point_indices]
         with timer("pnp"):
             pnp = solve_pnp(fine.pixels, matched_points, prepared.K, dist, cfg.matching, self.seed)
+        with timer("refine"):
+            pnp = self._refine(pnp, out, pyramid.points[0], fine.pixels, matched_points, prepared.K, dist)
 
         sx, sy = prepared.scale
         pixels = np.empty_like(fine.pixels, dtype=np.float64)
@@ -270,10 +274,10 @@ class Registrar:
     @staticmethod
     def _timings(timer: _Timer, total_start: float) -> dict[str, float]:
         t = timer.timings
-        for name in ("image", "voxel", "pyramid", "partition", "graph", "coarse", "fine", "pnp"):
+        for name in PREPROCESS_STAGES + ("graph",) + POSTPROCESS_STAGES:
             t.setdefault(name, 0.0)
-        t["preprocess"] = t["image"] + t["voxel"] + t["pyramid"] + t["partition"]
-        t["postprocess"] = t["coarse"] + t["fine"] + t["pnp"]
+        t["preprocess"] = sum(t[name] for name in PREPROCESS_STAGES)
+        t["postprocess"] = sum(t[name] for name in POSTPROCESS_STAGES)
         t["total"] = time.perf_counter() - total_start
         return t
 
@@ -291,6 +295,20 @@ class Registrar:
         h, w = self.config.image_size()
         depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
         return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+
+    def _refine(self, pnp: PnPResult, out: dict, points0: np.ndarray, pixels: np.ndarray, matched_points: np.ndarray,
+                K: np.ndarray, dist: np.ndarray | None) -> PnPResult:
+        """PnP's pose refined by guided matching (``MatchingConfig.refine_*``), its inliers among the fine
+        correspondences re-counted under the refined pose; ``pnp`` itself when it failed or refinement is off."""
+        m = self.config.matching
+        if not pnp.success or m.refine_radius_px == 0:
+            return pnp
+        ref = refine_pose(pnp.R, pnp.t, K, out["img_fine"][0], out["pcd_fine"], points0, m,
+                          self.config.patches.pixel_stride, dist)
+        if not ref.refined:
+            return pnp
+        err, z = reprojection_errors(pixels, matched_points, K, dist, ref.R, ref.t)
+        return replace(pnp, R=ref.R, t=ref.t, inliers=(err < m.pnp_reprojection_px) & (z > 0))
 
     def _accept(self, pnp_success: bool, reason: str, inliers: np.ndarray, coverage: float | None = None) -> tuple[bool, str]:
         """The acceptance rule (MatchingConfig: min_inliers, min_inlier_ratio, min_inlier_coverage)."""

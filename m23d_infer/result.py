@@ -6,6 +6,11 @@ from typing import Any
 
 import numpy as np
 
+#: The timed stages of ``Registrar.register``; ``Registration.timings`` also has their sums
+#: "preprocess" and "postprocess", "graph" and "total".
+PREPROCESS_STAGES = ("image", "voxel", "pyramid", "partition")
+POSTPROCESS_STAGES = ("coarse", "fine", "pnp", "refine")
+
 
 @dataclass
 class Registration:
@@ -27,9 +32,8 @@ class Registration:
             ``success`` is False.
         inlier_coverage: in [0, 1], the fraction of the cells of a ``coverage_grid`` x ``coverage_grid``
             grid over the image that hold at least one inlier (MatchingConfig).
-        timings: seconds per stage: ``preprocess``, ``graph``, ``postprocess``, ``pnp``,
-            ``total`` and finer entries (``image``, ``voxel``, ``pyramid``, ``partition``,
-            ``coarse``, ``fine``).
+        timings: seconds per stage (``PREPROCESS_STAGES``, ``graph``, ``POSTPROCESS_STAGES``), their
+            sums ``preprocess`` and ``postprocess``, and ``total``.
     """
 
     T_cam_from_cloud: np.ndarray

@@ -138,6 +138,7 @@ def test_evaluate_with_the_real_registrar_runs(tiny_registrar, tmp_path):
     # the results name the model they came from, with its exported provenance
     assert written["model"]["file"] == str(tiny_registrar.graph.info.path)
     assert written["model"]["provenance"] == json.loads(json.dumps(tiny_registrar.graph.info.provenance))
+    assert written["model"]["matching"]["refine_radius_px"] == tiny_registrar.config.matching.refine_radius_px
 
 
 def test_evaluate_summary_only_json(split, tmp_path):

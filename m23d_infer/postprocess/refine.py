@@ -1,0 +1,178 @@
+"""Pose-guided refinement: re-match the fine descriptors around the projections of the current pose.
+
+RANSAC's pose is only as precise as the correspondences behind it, and fine matching picks one
+pixel per point inside a whole coarse patch (up to 40 x 40 px). With a pose in hand the search can
+be local instead: every stage-0 point that the pose puts in the image and in front of the surface
+is matched to the pixel of highest descriptor similarity within ``radius`` px of its projection,
+and the pose is re-fitted (Levenberg-Marquardt) to the matches within ``inlier_factor * radius``
+px; the radius then shrinks (``MatchingConfig.refine_*``) and the search repeats.
+
+Self-occlusion: a point counts only when its depth is within ``ZBUFFER_TOLERANCE_M`` of the
+nearest projected point in its ``ZBUFFER_CELL_PX`` x ``ZBUFFER_CELL_PX`` image cell (points
+behind the visible surface would be matched to the surface's pixels).
+
+Frames: ``R``, ``t`` map cloud points into the camera frame (x_cam = R p + t); pixels are those of
+the model input (the frame of ``K``), (u, v) integer = pixel centre.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from m23d_infer.config import MatchingConfig
+from m23d_infer.errors import ConfigError
+
+__all__ = ["RefinedPose", "refine_pose", "refine_radii", "guided_matches"]
+
+#: Side of the image cells (model px) of the z-buffer that drops self-occluded points ...
+ZBUFFER_CELL_PX = 4
+#: ... and how far (m) behind a cell's nearest point a point may lie and still count as visible.
+ZBUFFER_TOLERANCE_M = 0.1
+#: Points closer to the camera than this (m) are not projected.
+MIN_DEPTH_M = 0.1
+#: Fewer matches than this end the refinement (the pose so far is kept).
+MIN_REFINE_MATCHES = 12
+#: Pose re-fits (inlier selection + Levenberg-Marquardt) per search radius.
+FITS_PER_RADIUS = 3
+#: Similarity entries gathered at once (bounds memory: points x window x descriptor width).
+_CHUNK_ELEMENTS = 1 << 23
+_LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-10)
+
+
+@dataclass
+class RefinedPose:
+    """Outcome of ``refine_pose``.
+
+    Attributes:
+        R: (3, 3) rotation cloud -> camera; the input pose when nothing could be refined.
+        t: (3,) translation (m).
+        radii: the search radii (px) that were run to the end.
+        num_matches: guided matches in the last round run (0 when none ran).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    radii: tuple[float, ...]
+    num_matches: int
+
+    @property
+    def refined(self) -> bool:
+        return len(self.radii) > 0
+
+
+def refine_radii(cfg: MatchingConfig) -> tuple[float, ...]:
+    """The search radii (px): ``refine_radius_px`` shrunk by ``refine_shrink`` down to
+    ``refine_min_radius_px`` (that one included); () when ``refine_radius_px`` is 0 (off)."""
+    r, out = float(cfg.refine_radius_px), []
+    if not (0.0 < float(cfg.refine_shrink) < 1.0):
+        raise ConfigError(f"refine_shrink must lie in (0, 1), got {cfg.refine_shrink!r}")
+    if not float(cfg.refine_inlier_factor) > 0.0:
+        raise ConfigError(f"refine_inlier_factor must be > 0, got {cfg.refine_inlier_factor!r}")
+    if not np.isfinite(r) or r < 0:
+        raise ConfigError(f"refine_radius_px must be >= 0 (0 = off), got {cfg.refine_radius_px!r}")
+    if r == 0:
+        return ()
+    if not float(cfg.refine_min_radius_px) > 0.0:
+        raise ConfigError(f"refine_min_radius_px must be > 0, got {cfg.refine_min_radius_px!r}")
+    floor = min(float(cfg.refine_min_radius_px), r)
+    while r > floor + 1e-9:
+        out.append(r)
+        r *= float(cfg.refine_shrink)
+    return tuple(out) + (floor,)
+
+
+def guided_matches(
+    R: np.ndarray, t: np.ndarray, K: np.ndarray, img_fine: np.ndarray, pcd_fine: np.ndarray,
+    points: np.ndarray, radius: float, stride: int = 1, dist: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Match every visible point to the most similar pixel near its projection under (R, t).
+
+    Args:
+        R, t: (3, 3), (3,) pose cloud -> camera.
+        K: (3, 3) intrinsics of the model input.
+        img_fine: (Df, H/s, W/s) L2-normalised fine image map.
+        pcd_fine: (N, Df) L2-normalised point descriptors of ``points``.
+        points: (N, 3) the stage-0 points (cloud frame, m).
+        radius: search half-width (model px) around each projection.
+        stride: the fine map's pixel stride s.
+        dist: OpenCV distortion coefficients of the image, or None.
+
+    Returns:
+        (pixels (M, 2) float64 model px, point indices (M,) int64, cosine similarities (M,)).
+    """
+    df, hs, ws = img_fine.shape
+    pts = np.asarray(points, np.float64)
+    cam = pts @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
+    front = cam[:, 2] > MIN_DEPTH_M
+    idx = np.flatnonzero(front)
+    if dist is None:
+        uv = cam[idx, :2] / cam[idx, 2:3] @ K[:2, :2].T + K[:2, 2]
+    else:
+        uv = cv2.projectPoints(cam[idx], np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    cell = np.rint(uv / stride).astype(np.int64)  # nearest fine-map cell
+    inside = (cell[:, 0] >= 0) & (cell[:, 0] < ws) & (cell[:, 1] >= 0) & (cell[:, 1] < hs)
+    idx, cell, z = idx[inside], cell[inside], cam[idx[inside], 2]
+    empty = (np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0))
+    if len(idx) == 0:
+        return empty
+    zb = max(1, ZBUFFER_CELL_PX // stride)
+    key = (cell[:, 1] // zb) * (ws // zb + 1) + cell[:, 0] // zb
+    nearest = np.full(int(key.max()) + 1, np.inf)
+    np.minimum.at(nearest, key, z)
+    visible = z <= nearest[key] + ZBUFFER_TOLERANCE_M
+    idx, cell = idx[visible], cell[visible]
+    r = max(0, int(round(radius / stride)))
+    du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
+    du, dv = du.ravel(), dv.ravel()
+    flat_map = np.ascontiguousarray(img_fine.reshape(df, -1).T, dtype=np.float32)  # (Hs*Ws, Df)
+    desc = np.asarray(pcd_fine, np.float32)
+    chunk = max(1, _CHUNK_ELEMENTS // (len(du) * df))
+    pix, sims = np.empty((len(idx), 2)), np.empty(len(idx))
+    for s in range(0, len(idx), chunk):
+        c = cell[s:s + chunk]
+        cu = np.clip(c[:, :1] + du[None], 0, ws - 1)
+        cv_ = np.clip(c[:, 1:] + dv[None], 0, hs - 1)
+        sim = np.einsum("nwd,nd->nw", flat_map[cv_ * ws + cu], desc[idx[s:s + chunk]])
+        best = sim.argmax(axis=1)
+        rows = np.arange(len(c))
+        pix[s:s + chunk, 0] = cu[rows, best] * stride
+        pix[s:s + chunk, 1] = cv_[rows, best] * stride
+        sims[s:s + chunk] = sim[rows, best]
+    return pix, idx.astype(np.int64), sims
+
+
+def refine_pose(
+    R: np.ndarray, t: np.ndarray, K: np.ndarray, img_fine: np.ndarray, pcd_fine: np.ndarray,
+    points: np.ndarray, cfg: MatchingConfig, stride: int = 1, dist: np.ndarray | None = None,
+) -> RefinedPose:
+    """Refine a pose by guided matching at shrinking radii (see the module docstring).
+
+    Args: as :func:`guided_matches`; ``cfg`` gives the radii (:func:`refine_radii`) and
+    ``refine_inlier_factor``. Returns the input pose unchanged when refinement is off, or the pose
+    after the last round that had at least ``MIN_REFINE_MATCHES`` matches and stayed finite.
+    """
+    K = np.asarray(K, np.float64)
+    rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
+    tvec = np.asarray(t, np.float64).reshape(3, 1)
+    done, count = [], 0
+    for radius in refine_radii(cfg):
+        Rk, _ = cv2.Rodrigues(rvec)
+        pix, idx, _ = guided_matches(Rk, tvec.ravel(), K, img_fine, pcd_fine, points, radius, stride, dist)
+        if len(idx) < MIN_REFINE_MATCHES:
+            break
+        obj = np.asarray(points, np.float64)[idx]
+        r_new, t_new = rvec.copy(), tvec.copy()
+        for _ in range(FITS_PER_RADIUS):
+            proj, _ = cv2.projectPoints(obj, r_new, t_new, K, dist)
+            close = np.linalg.norm(proj.reshape(-1, 2) - pix, axis=1) < cfg.refine_inlier_factor * radius
+            if close.sum() < MIN_REFINE_MATCHES:
+                break
+            r_new, t_new = cv2.solvePnPRefineLM(obj[close], pix[close], K, dist, r_new, t_new, _LM_CRITERIA)
+        if not (np.isfinite(r_new).all() and np.isfinite(t_new).all()):
+            break
+        rvec, tvec, count = r_new, t_new, len(idx)
+        done.append(radius)
+    Rk, _ = cv2.Rodrigues(rvec)
+    return RefinedPose(Rk, tvec.ravel(), tuple(done), count)

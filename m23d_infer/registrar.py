@@ -14,7 +14,7 @@ from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
 from m23d_infer.postprocess.matching import coarse_match, fine_match
 from m23d_infer.postprocess.pnp import PnPResult, reprojection_errors, solve_pnp
-from m23d_infer.postprocess.refine import refine_pose
+from m23d_infer.postprocess.refine import refine_pose, refine_radii
 from m23d_infer.preprocess.image import prepare_image
 from m23d_infer.preprocess.patches import image_node_valid, image_patches, partition_points
 from m23d_infer.preprocess.pyramid import build_point_pyramid, voxel_downsample
@@ -121,6 +121,7 @@ class Registrar:
         self.max_points = int(max_points)
         h, w = self.config.image_size()
         self.image_patches = image_patches(h, w, self.config.patches)
+        refine_radii(self.config.matching)  # a bad refine_* setting is a ConfigError now, not at the first pose
 
     def register(
         self,
@@ -301,7 +302,7 @@ class Registrar:
         """PnP's pose refined by guided matching (``MatchingConfig.refine_*``), its inliers among the fine
         correspondences re-counted under the refined pose; ``pnp`` itself when it failed or refinement is off."""
         m = self.config.matching
-        if not pnp.success or m.refine_radius_px == 0:
+        if not pnp.success:
             return pnp
         ref = refine_pose(pnp.R, pnp.t, K, out["img_fine"][0], out["pcd_fine"], points0, m,
                           self.config.patches.pixel_stride, dist)

@@ -104,3 +104,12 @@ def test_registrar_reports_the_refined_pose_with_its_inliers(tiny_model_path, ti
     T = a.T_cam_from_cloud
     err, z = reprojection_errors(model_px, a.points, prep.K, None, T[:3, :3], T[:3, 3])
     assert np.array_equal(a.inliers, (err < on.config.matching.pnp_reprojection_px) & (z > 0))
+
+
+def test_registrar_refuses_a_model_with_bad_refine_settings(tiny_model_path, tmp_path):
+    from m23d.export import copy_with_matching
+    from m23d_infer import Registrar
+
+    bad = copy_with_matching(tiny_model_path, tmp_path / "bad.onnx", {"refine_shrink": 1.0})
+    with pytest.raises(ConfigError, match="refine_shrink"):
+        Registrar(bad)

@@ -83,6 +83,22 @@ def refine_radii(cfg: MatchingConfig) -> tuple[float, ...]:
     return tuple(out) + (floor,)
 
 
+@dataclass(frozen=True)
+class _FineInputs:
+    """The fine map and the point descriptors in the layout the search gathers from (built once per pose)."""
+
+    flat_map: np.ndarray  # (Hs*Ws, Df) float32
+    map_shape: tuple[int, int]  # (Hs, Ws)
+    descriptors: np.ndarray  # (N, Df) float32
+    points: np.ndarray  # (N, 3) float64
+
+    @classmethod
+    def build(cls, img_fine: np.ndarray, pcd_fine: np.ndarray, points: np.ndarray) -> "_FineInputs":
+        df, hs, ws = img_fine.shape
+        return cls(np.ascontiguousarray(img_fine.reshape(df, -1).T, dtype=np.float32), (hs, ws),
+                   np.asarray(pcd_fine, np.float32), np.asarray(points, np.float64))
+
+
 def guided_matches(
     R: np.ndarray, t: np.ndarray, K: np.ndarray, img_fine: np.ndarray, pcd_fine: np.ndarray,
     points: np.ndarray, radius: float, stride: int = 1, dist: np.ndarray | None = None,
@@ -102,9 +118,13 @@ def guided_matches(
     Returns:
         (pixels (M, 2) float64 model px, point indices (M,) int64, cosine similarities (M,)).
     """
-    df, hs, ws = img_fine.shape
-    pts = np.asarray(points, np.float64)
-    cam = pts @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
+    return _guided(_FineInputs.build(img_fine, pcd_fine, points), R, t, np.asarray(K, np.float64), radius, stride, dist)
+
+
+def _guided(fine: _FineInputs, R, t, K, radius, stride, dist):
+    hs, ws = fine.map_shape
+    df = fine.flat_map.shape[1]
+    cam = fine.points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
     front = cam[:, 2] > MIN_DEPTH_M
     idx = np.flatnonzero(front)
     if dist is None:
@@ -126,15 +146,13 @@ def guided_matches(
     r = max(0, int(round(radius / stride)))
     du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
     du, dv = du.ravel(), dv.ravel()
-    flat_map = np.ascontiguousarray(img_fine.reshape(df, -1).T, dtype=np.float32)  # (Hs*Ws, Df)
-    desc = np.asarray(pcd_fine, np.float32)
     chunk = max(1, _CHUNK_ELEMENTS // (len(du) * df))
     pix, sims = np.empty((len(idx), 2)), np.empty(len(idx))
     for s in range(0, len(idx), chunk):
         c = cell[s:s + chunk]
         cu = np.clip(c[:, :1] + du[None], 0, ws - 1)
         cv_ = np.clip(c[:, 1:] + dv[None], 0, hs - 1)
-        sim = np.einsum("nwd,nd->nw", flat_map[cv_ * ws + cu], desc[idx[s:s + chunk]])
+        sim = np.einsum("nwd,nd->nw", fine.flat_map[cv_ * ws + cu], fine.descriptors[idx[s:s + chunk]])
         best = sim.argmax(axis=1)
         rows = np.arange(len(c))
         pix[s:s + chunk, 0] = cu[rows, best] * stride
@@ -156,13 +174,15 @@ def refine_pose(
     K = np.asarray(K, np.float64)
     rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
     tvec = np.asarray(t, np.float64).reshape(3, 1)
+    radii = refine_radii(cfg)
+    fine = _FineInputs.build(img_fine, pcd_fine, points) if radii else None  # once for every radius
     done, count = [], 0
-    for radius in refine_radii(cfg):
+    for radius in radii:
         Rk, _ = cv2.Rodrigues(rvec)
-        pix, idx, _ = guided_matches(Rk, tvec.ravel(), K, img_fine, pcd_fine, points, radius, stride, dist)
+        pix, idx, _ = _guided(fine, Rk, tvec.ravel(), K, radius, stride, dist)
         if len(idx) < MIN_REFINE_MATCHES:
             break
-        obj = np.asarray(points, np.float64)[idx]
+        obj = fine.points[idx]
         r_new, t_new = rvec.copy(), tvec.copy()
         for _ in range(FITS_PER_RADIUS):
             proj, _ = cv2.projectPoints(obj, r_new, t_new, K, dist)

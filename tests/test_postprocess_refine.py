@@ -54,6 +54,28 @@ def test_guided_matches_find_the_true_pixels_near_a_perturbed_pose():
     assert np.mean(np.all(far == pix[idx2], axis=1)) < 0.1
 
 
+@pytest.mark.parametrize("stride,radius", [(1, 5), (2, 6), (1, 0)])
+def test_guided_matches_equal_a_brute_force_window_search(stride, radius):
+    """The tiled matrix products pick what an explicit argmax over each clipped window picks."""
+    pts, desc, fmap, _ = _scene(seed=3, n=600)
+    fmap = np.ascontiguousarray(fmap[:, ::stride, ::stride])
+    R, t = _pose(rx=0.02, ty=0.05)
+    found, idx, sim = guided_matches(R, t, K, fmap, desc, pts, radius=radius, stride=stride)
+    assert len(idx) > 100
+    hs, ws = fmap.shape[1:]
+    cam = pts[idx] @ R.T + t
+    cell = np.rint((cam[:, :2] / cam[:, 2:] @ K[:2, :2].T + K[:2, 2]) / stride).astype(int)
+    r = int(round(radius / stride))
+    for k, (cu, cv) in enumerate(cell):
+        us = np.clip(np.arange(cu - r, cu + r + 1), 0, ws - 1)
+        vs = np.clip(np.arange(cv - r, cv + r + 1), 0, hs - 1)
+        vv, uu = np.meshgrid(vs, us, indexing="ij")
+        scores = np.einsum("dn,d->n", fmap[:, vv.ravel(), uu.ravel()], desc[idx[k]])
+        best = int(scores.argmax())
+        assert np.array_equal(found[k], [uu.ravel()[best] * stride, vv.ravel()[best] * stride])
+        assert sim[k] == pytest.approx(scores[best], abs=1e-5)
+
+
 def test_guided_matches_drop_points_behind_the_surface():
     pts, desc, fmap, _ = _scene(n=50)
     hidden = pts[:1] * (1.0 + 3 * ZBUFFER_TOLERANCE_M / pts[0, 2])  # same ray, well behind point 0

@@ -36,8 +36,8 @@ MIN_DEPTH_M = 0.1
 MIN_REFINE_MATCHES = 12
 #: Pose re-fits (inlier selection + Levenberg-Marquardt) per search radius.
 FITS_PER_RADIUS = 3
-#: Similarity entries gathered at once (bounds memory: points x window x descriptor width).
-_CHUNK_ELEMENTS = 1 << 23
+#: Side (fine-map cells) of the tiles whose points' windows are scored with one matrix product.
+TILE_CELLS = 16
 _LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-10)
 
 
@@ -123,7 +123,6 @@ def guided_matches(
 
 def _guided(fine: _FineInputs, R, t, K, radius, stride, dist):
     hs, ws = fine.map_shape
-    df = fine.flat_map.shape[1]
     cam = fine.points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
     front = cam[:, 2] > MIN_DEPTH_M
     idx = np.flatnonzero(front)
@@ -146,18 +145,27 @@ def _guided(fine: _FineInputs, R, t, K, radius, stride, dist):
     r = max(0, int(round(radius / stride)))
     du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
     du, dv = du.ravel(), dv.ravel()
-    chunk = max(1, _CHUNK_ELEMENTS // (len(du) * df))
+    # Points grouped by TILE_CELLS x TILE_CELLS tile of the map: one matrix product per tile with the
+    # map pixels its points' windows span, then each window's similarities are picked out of it.
+    grid = fine.flat_map.reshape(hs, ws, -1)
+    key = (cell[:, 1] // TILE_CELLS) * (ws // TILE_CELLS + 1) + cell[:, 0] // TILE_CELLS
+    order = np.argsort(key, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(key[order]) != 0])
     pix, sims = np.empty((len(idx), 2)), np.empty(len(idx))
-    for s in range(0, len(idx), chunk):
-        c = cell[s:s + chunk]
+    for sel in np.split(order, starts[1:]):
+        c = cell[sel]
+        u0, u1 = max(int(c[:, 0].min()) - r, 0), min(int(c[:, 0].max()) + r, ws - 1)
+        v0, v1 = max(int(c[:, 1].min()) - r, 0), min(int(c[:, 1].max()) + r, hs - 1)
+        box = grid[v0:v1 + 1, u0:u1 + 1].reshape(-1, grid.shape[2])
+        scores = fine.descriptors[idx[sel]] @ box.T  # (n, box px)
         cu = np.clip(c[:, :1] + du[None], 0, ws - 1)
         cv_ = np.clip(c[:, 1:] + dv[None], 0, hs - 1)
-        sim = np.einsum("nwd,nd->nw", fine.flat_map[cv_ * ws + cu], fine.descriptors[idx[s:s + chunk]])
-        best = sim.argmax(axis=1)
         rows = np.arange(len(c))
-        pix[s:s + chunk, 0] = cu[rows, best] * stride
-        pix[s:s + chunk, 1] = cv_[rows, best] * stride
-        sims[s:s + chunk] = sim[rows, best]
+        sim = scores[rows[:, None], (cv_ - v0) * (u1 - u0 + 1) + (cu - u0)]
+        best = sim.argmax(axis=1)
+        pix[sel, 0] = cu[rows, best] * stride
+        pix[sel, 1] = cv_[rows, best] * stride
+        sims[sel] = sim[rows, best]
     return pix, idx.astype(np.int64), sims
 
 

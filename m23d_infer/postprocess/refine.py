@@ -36,8 +36,8 @@ MIN_DEPTH_M = 0.1
 MIN_REFINE_MATCHES = 12
 #: Pose re-fits (inlier selection + Levenberg-Marquardt) per search radius.
 FITS_PER_RADIUS = 3
-#: Side (fine-map cells) of the tiles whose points' windows are scored with one matrix product.
-TILE_CELLS = 16
+#: Side (fine-map cells) of the tiles whose points' windows are scored together.
+TILE_CELLS = 8
 _LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-10)
 
 
@@ -145,8 +145,10 @@ def _guided(fine: _FineInputs, R, t, K, radius, stride, dist):
     r = max(0, int(round(radius / stride)))
     du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
     du, dv = du.ravel(), dv.ravel()
-    # Points grouped by TILE_CELLS x TILE_CELLS tile of the map: one matrix product per tile with the
-    # map pixels its points' windows span, then each window's similarities are picked out of it.
+    # Points grouped by TILE_CELLS x TILE_CELLS tile of the map: the similarities of a tile's points to
+    # every map pixel their windows span at once, then each window's picked out of them. np.einsum adds
+    # the products in the same order as scoring each window alone, so the matches are the same to the
+    # bit; a BLAS product (faster) rounds differently, and in these smooth maps near-ties then flip.
     grid = fine.flat_map.reshape(hs, ws, -1)
     key = (cell[:, 1] // TILE_CELLS) * (ws // TILE_CELLS + 1) + cell[:, 0] // TILE_CELLS
     order = np.argsort(key, kind="stable")
@@ -157,7 +159,7 @@ def _guided(fine: _FineInputs, R, t, K, radius, stride, dist):
         u0, u1 = max(int(c[:, 0].min()) - r, 0), min(int(c[:, 0].max()) + r, ws - 1)
         v0, v1 = max(int(c[:, 1].min()) - r, 0), min(int(c[:, 1].max()) + r, hs - 1)
         box = grid[v0:v1 + 1, u0:u1 + 1].reshape(-1, grid.shape[2])
-        scores = fine.descriptors[idx[sel]] @ box.T  # (n, box px)
+        scores = np.einsum("nd,pd->np", fine.descriptors[idx[sel]], box)  # (n, box px)
         cu = np.clip(c[:, :1] + du[None], 0, ws - 1)
         cv_ = np.clip(c[:, 1:] + dv[None], 0, hs - 1)
         rows = np.arange(len(c))

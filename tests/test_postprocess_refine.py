@@ -56,7 +56,7 @@ def test_guided_matches_find_the_true_pixels_near_a_perturbed_pose():
 
 @pytest.mark.parametrize("stride,radius", [(1, 5), (2, 6), (1, 0)])
 def test_guided_matches_equal_a_brute_force_window_search(stride, radius):
-    """The tiled matrix products pick what an explicit argmax over each clipped window picks."""
+    """The tiled search picks what an explicit argmax over each clipped window picks, to the bit."""
     pts, desc, fmap, _ = _scene(seed=3, n=600)
     fmap = np.ascontiguousarray(fmap[:, ::stride, ::stride])
     R, t = _pose(rx=0.02, ty=0.05)

@@ -85,17 +85,15 @@ def refine_radii(cfg: MatchingConfig) -> tuple[float, ...]:
 
 @dataclass(frozen=True)
 class _FineInputs:
-    """The fine map and the point descriptors in the layout the search gathers from (built once per pose)."""
+    """The fine map and the point descriptors in the layout the search reads (built once per pose)."""
 
-    flat_map: np.ndarray  # (Hs*Ws, Df) float32
-    map_shape: tuple[int, int]  # (Hs, Ws)
+    grid: np.ndarray  # (Hs, Ws, Df) float32, channels last
     descriptors: np.ndarray  # (N, Df) float32
     points: np.ndarray  # (N, 3) float64
 
     @classmethod
     def build(cls, img_fine: np.ndarray, pcd_fine: np.ndarray, points: np.ndarray) -> "_FineInputs":
-        df, hs, ws = img_fine.shape
-        return cls(np.ascontiguousarray(img_fine.reshape(df, -1).T, dtype=np.float32), (hs, ws),
+        return cls(np.ascontiguousarray(np.moveaxis(img_fine, 0, -1), dtype=np.float32),
                    np.asarray(pcd_fine, np.float32), np.asarray(points, np.float64))
 
 
@@ -122,7 +120,7 @@ def guided_matches(
 
 
 def _guided(fine: _FineInputs, R, t, K, radius, stride, dist):
-    hs, ws = fine.map_shape
+    hs, ws, df = fine.grid.shape
     cam = fine.points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
     front = cam[:, 2] > MIN_DEPTH_M
     idx = np.flatnonzero(front)
@@ -149,7 +147,6 @@ def _guided(fine: _FineInputs, R, t, K, radius, stride, dist):
     # every map pixel their windows span at once, then each window's picked out of them. np.einsum adds
     # the products in the same order as scoring each window alone, so the matches are the same to the
     # bit; a BLAS product (faster) rounds differently, and in these smooth maps near-ties then flip.
-    grid = fine.flat_map.reshape(hs, ws, -1)
     key = (cell[:, 1] // TILE_CELLS) * (ws // TILE_CELLS + 1) + cell[:, 0] // TILE_CELLS
     order = np.argsort(key, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(key[order]) != 0])
@@ -158,7 +155,7 @@ def _guided(fine: _FineInputs, R, t, K, radius, stride, dist):
         c = cell[sel]
         u0, u1 = max(int(c[:, 0].min()) - r, 0), min(int(c[:, 0].max()) + r, ws - 1)
         v0, v1 = max(int(c[:, 1].min()) - r, 0), min(int(c[:, 1].max()) + r, hs - 1)
-        box = grid[v0:v1 + 1, u0:u1 + 1].reshape(-1, grid.shape[2])
+        box = fine.grid[v0:v1 + 1, u0:u1 + 1].reshape(-1, df)
         scores = np.einsum("nd,pd->np", fine.descriptors[idx[sel]], box)  # (n, box px)
         cu = np.clip(c[:, :1] + du[None], 0, ws - 1)
         cv_ = np.clip(c[:, 1:] + dv[None], 0, hs - 1)

@@ -266,7 +266,9 @@ def _export_graph(matcher: Matcher, args: tuple, path: Path, opset: int, exporte
 
     num_stages = matcher.cfg.points.num_stages
     names = graph_io.input_names(num_stages)
-    with warnings.catch_warnings():
+    # no_grad: the graph of inference (e.g. max pooling as ReduceMax; with a gradient, models/point_backbone.py
+    # takes another path that is only faster to train)
+    with warnings.catch_warnings(), torch.no_grad():
         # TracerWarnings about Python ints from tensor shapes are expected: those
         # values stay symbolic in the graph, and verification at other sizes checks it.
         warnings.simplefilter("ignore")

@@ -31,8 +31,19 @@ def max_pool(feats: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tenso
     """Max over neighbours: feats (N, C), indices (M, K) padded with N -> (M, C).
 
     The shadow row is 0, as in KPConv's reference (padding never beats 0).
+
+    When a gradient is needed, the maximum is taken again as one ``gather`` of the winning rows,
+    whose backward is an (N+1, C) scatter; ``amax``'s backward builds an (M, K, C) mask and
+    gradient, which made it the costliest backward op of a ``lite`` training step. The values are
+    the same; only exact ties differ (``amax`` splits their gradient, this gives it to the first
+    neighbour). Without a gradient (inference, export) it is the plain ``amax`` (ONNX ReduceMax).
     """
-    return gather_rows(pad_shadow_features(feats), neighbor_indices).amax(dim=1)
+    padded = pad_shadow_features(feats)
+    if not (torch.is_grad_enabled() and padded.requires_grad):
+        return gather_rows(padded, neighbor_indices).amax(dim=1)
+    with torch.no_grad():
+        winner = gather_rows(padded, neighbor_indices).max(dim=1).indices  # (M, C): first maximal neighbour
+    return torch.gather(padded, 0, torch.gather(neighbor_indices, 1, winner))
 
 
 def interpolate(

@@ -61,6 +61,9 @@ def test_metadata_is_readable_by_the_runtime(small_export):
     assert [o.name for o in model.graph.output] == list(graph_io.OUTPUT_NAMES)
     dims = [d.dim_param for d in model.graph.input[0].type.tensor_type.shape.dim]
     assert dims[2:] == ["height", "width"]
+    # the inference graph: the strided blocks' max pooling is a ReduceMax, not the training path (ArgMax + gathers)
+    ops = [n.op_type for n in model.graph.node]
+    assert ops.count("ReduceMax") >= cfg.points.num_stages - 1 and "ArgMax" not in ops
 
 
 def test_build_metadata_keys():

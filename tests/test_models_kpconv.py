@@ -76,6 +76,28 @@ def test_max_pool_and_shadow_row():
     torch.testing.assert_close(out, torch.tensor([[3.0, -2.0], [1.0, 0.0], [0.0, 0.0]]))
 
 
+def test_max_pool_gradient_path_equals_amax():
+    # with a gradient, max_pool takes the winning rows by gather; values and (tie-free) gradient as amax's
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(50, 8, generator=g)
+    idx = torch.randint(0, 51, (30, 6), generator=g)  # 50 = the shadow row
+    grad_out = torch.randn(30, 8, generator=g)
+    a = feats.clone().requires_grad_(True)
+    ref = torch.cat([a, torch.zeros_like(a[:1])])[idx].amax(dim=1)
+    ref.backward(grad_out)
+    b = feats.clone().requires_grad_(True)
+    out = max_pool(b, idx)
+    out.backward(grad_out)
+    assert out.grad_fn is not None and torch.equal(out, ref.detach())
+    torch.testing.assert_close(b.grad, a.grad)
+    with torch.no_grad():
+        assert torch.equal(max_pool(feats, idx), ref.detach())
+    # an exact tie: the whole gradient goes to the first maximal neighbour
+    t = torch.tensor([[2.0], [2.0]], requires_grad=True)
+    max_pool(t, torch.tensor([[1, 0]])).sum().backward()
+    assert t.grad.tolist() == [[0.0], [1.0]]
+
+
 def test_inverse_squared_distance_interpolation():
     s = torch.tensor([[1.0, 0, 0], [0, 2.0, 0]])
     f = torch.tensor([[4.0], [8.0]])

@@ -140,6 +140,35 @@ def test_resume_equals_an_uninterrupted_run(toy, tmp_path):
     assert a.neighbor_limits == b.neighbor_limits and a.provenance["steps"] == 3
 
 
+def test_a_run_saved_with_an_unfused_optimiser_resumes_fused(toy, tmp_path):
+    import torch
+
+    cfg = TrainConfig(epochs=1, mask_strategy="none", **FAST)
+    part = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg.replace(max_steps=1))
+    data = torch.load(part.checkpoint, weights_only=False)
+    for group in data["train_state"]["optimizer"]["param_groups"]:  # as saved before the optimiser was fused
+        group["fused"] = None
+    torch.save(data, part.checkpoint)
+    resumed = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg.replace(max_steps=2), resume=tmp_path / "run")
+    groups = torch.load(resumed.checkpoint, weights_only=False)["train_state"]["optimizer"]["param_groups"]
+    assert resumed.step == 2 and all(g["fused"] is True for g in groups)
+
+
+def test_a_non_finite_gradient_stops_the_run(toy, tmp_path, monkeypatch):
+    from m23d.train import trainer
+
+    real = trainer.build_matcher
+
+    def poisoned(cfg):  # finite losses, one NaN gradient
+        matcher = real(cfg)
+        next(matcher.parameters()).register_hook(lambda g: g * float("nan"))
+        return matcher
+
+    monkeypatch.setattr(trainer, "build_matcher", poisoned)
+    with pytest.raises(TrainingError, match="a gradient became NaN/Inf at step 0"):
+        train(toy, tmp_path / "run", config="tiny", train_cfg=TrainConfig(epochs=1, mask_strategy="none", **FAST))
+
+
 def test_bad_input_is_refused_before_training(toy, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()

@@ -55,7 +55,9 @@ from m23d.train.dataset import PairDataset, find_split
 from m23d.train.losses import coarse_matching_loss
 from m23d.train.wrapper import LOSS_TERMS, M23DTrainModel, StepContext, finite_terms
 
-__all__ = ["train", "TrainResult", "validate", "resolve_device", "resumed_train_config", "TRAIN_STATE_VERSION"]
+__all__ = [
+    "train", "TrainResult", "validate", "make_optimizer", "resolve_device", "resumed_train_config", "TRAIN_STATE_VERSION",
+]
 
 #: Version of the train_state layout inside checkpoints.
 TRAIN_STATE_VERSION = 1
@@ -140,6 +142,20 @@ def _epoch_samples(ds: PairDataset, indices: np.ndarray, epoch: int, num_workers
         collate_fn=_as_is, worker_init_fn=_one_thread_worker, prefetch_factor=2,
     )
     return iter(loader)
+
+
+def make_optimizer(model: torch.nn.Module, tcfg: TrainConfig) -> torch.optim.Adam:
+    """Adam over all parameters (lr, weight decay of ``tcfg``), fused: one kernel over all ~530 parameter
+    tensors of ``lite`` instead of a loop (which cost ~30 ms of a ~0.4 s step on the CPU); the same update up
+    to float rounding."""
+    return torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay, fused=True)
+
+
+def _gradients_finite(model: torch.nn.Module) -> bool:
+    """False when any gradient holds a NaN/Inf: their total 2-norm (one foreach kernel, not ~530 checks) is not
+    finite (it would also be for a finite gradient beyond ~1e19 per element, a diverged run all the same)."""
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    return not grads or bool(torch.isfinite(torch.nn.utils.get_total_norm(grads)))
 
 
 def _to_float_dict(d: dict[str, Any]) -> dict[str, float]:
@@ -450,7 +466,7 @@ def train(
     if init is not None:
         say(_load_training_heads(model, init, init_from))
     model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    opt = make_optimizer(model, tcfg)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tcfg.lr_decay)
     prog = _Progress()
     out.mkdir(parents=True, exist_ok=True)
@@ -460,6 +476,8 @@ def train(
         try:
             model.aux.load_state_dict(ts["aux_model"], strict=True)
             opt.load_state_dict(ts["optimizer"])
+            for group in opt.param_groups:  # a saved group brings its own flag (None in runs saved before fused)
+                group["fused"] = True
         except (RuntimeError, ValueError, KeyError) as exc:
             raise ConfigError(f"cannot resume: the checkpoint's training state does not fit this model: {exc}") from None
         sched.load_state_dict(ts["scheduler"])
@@ -525,14 +543,15 @@ def train(
                 if bad is None:
                     opt.zero_grad(set_to_none=True)
                     result.loss.backward()
-                    if not all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None):
+                    if not _gradients_finite(model):
                         bad = "gradient"
                 if bad is not None:
                     path = save(keep_step_file=False)
+                    what = "a gradient became NaN/Inf" if bad == "gradient" else (
+                        f"loss term {bad!r} became {float(result.terms[bad].detach())}")
                     raise TrainingError(
-                        f"loss term {bad!r} became {float(result.terms.get(bad, result.loss).detach())} at step "
-                        f"{prog.step} (epoch {prog.epoch}, pair {index} {sample.scene_name}); the last good state "
-                        f"(after step {prog.step}) is saved in {path}"
+                        f"{what} at step {prog.step} (epoch {prog.epoch}, pair {index} {sample.scene_name}); the last "
+                        f"good state (after step {prog.step}) is saved in {path}"
                     )
                 opt.step()
                 if result.reward is not None:

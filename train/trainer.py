@@ -151,6 +151,11 @@ def make_optimizer(model: torch.nn.Module, tcfg: TrainConfig) -> torch.optim.Ada
     return torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay, fused=True)
 
 
+def make_scheduler(opt: torch.optim.Optimizer, tcfg: TrainConfig) -> torch.optim.lr_scheduler.ExponentialLR:
+    """The lr schedule: ``tcfg.lr`` times ``tcfg.lr_decay`` per completed epoch."""
+    return torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tcfg.lr_decay)
+
+
 def _gradients_finite(model: torch.nn.Module) -> bool:
     """False when any gradient holds a NaN/Inf: their total 2-norm (one foreach kernel, not ~530 checks) is not
     finite (it would also be for a finite gradient beyond ~1e19 per element, a diverged run all the same)."""
@@ -354,6 +359,23 @@ def _load_training_heads(model: "M23DTrainModel", init, init_from) -> str:
     return f"started from the matcher and MAE/RL weights of {init_from} (new optimiser, schedule and step count)"
 
 
+def restore_training_state(ckpt, model: "M23DTrainModel", opt, sched) -> _Progress:
+    """Load a resumable checkpoint's MAE/RL weights, Adam state and lr schedule into a freshly built
+    ``model`` (whose matcher is the checkpoint's), ``opt`` (:func:`make_optimizer`) and ``sched``; returns
+    where the run stopped (step, epoch, position in the epoch, RL reward baseline). ConfigError when the
+    state does not fit."""
+    ts = ckpt.train_state
+    try:
+        model.aux.load_state_dict(ts["aux_model"], strict=True)
+        opt.load_state_dict(ts["optimizer"])
+        for group in opt.param_groups:  # a saved group brings its own flag (None in runs saved before fused)
+            group["fused"] = True
+        sched.load_state_dict(ts["scheduler"])
+    except (RuntimeError, ValueError, KeyError) as exc:
+        raise ConfigError(f"cannot resume: the checkpoint's training state does not fit this model: {exc}") from None
+    return _Progress(int(ts["step"]), int(ts["epoch"]), int(ts["position"]), ts.get("reward_baseline"))
+
+
 def resumed_train_config(resume: str | os.PathLike) -> TrainConfig:
     """The TrainConfig stored in a checkpoint (file or run folder), to build a resume request from."""
     ckpt = load_checkpoint(_resume_path(resume))
@@ -467,22 +489,13 @@ def train(
         say(_load_training_heads(model, init, init_from))
     model.train()
     opt = make_optimizer(model, tcfg)
-    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tcfg.lr_decay)
+    sched = make_scheduler(opt, tcfg)
     prog = _Progress()
     out.mkdir(parents=True, exist_ok=True)
     train_log, val_log = out / "train_log.jsonl", out / "val_log.jsonl"
     if ckpt is not None:
-        ts = ckpt.train_state
-        try:
-            model.aux.load_state_dict(ts["aux_model"], strict=True)
-            opt.load_state_dict(ts["optimizer"])
-            for group in opt.param_groups:  # a saved group brings its own flag (None in runs saved before fused)
-                group["fused"] = True
-        except (RuntimeError, ValueError, KeyError) as exc:
-            raise ConfigError(f"cannot resume: the checkpoint's training state does not fit this model: {exc}") from None
-        sched.load_state_dict(ts["scheduler"])
-        prog = _Progress(int(ts["step"]), int(ts["epoch"]), int(ts["position"]), ts.get("reward_baseline"))
-        _set_rng_state(ts.get("rng", {}))
+        prog = restore_training_state(ckpt, model, opt, sched)
+        _set_rng_state(ckpt.train_state.get("rng", {}))
         _truncate_log(train_log, prog.step)
         say(f"resumed from {resume} at step {prog.step} (epoch {prog.epoch}, pair {prog.position})")
     provenance = {

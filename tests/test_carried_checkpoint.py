@@ -1,0 +1,54 @@
+"""The training state carried between sessions (checkpoints/README.md): it must resume, and its committed
+log must reach exactly the step it holds, so that the next session continues the run and loses nothing."""
+import gzip
+import json
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from m23d.models import load_checkpoint
+from m23d.train.config import TrainConfig
+from m23d.train.trainer import (
+    TRAIN_STATE_VERSION, _check_same_network, make_optimizer, make_scheduler, restore_training_state,
+)
+from m23d.train.wrapper import M23DTrainModel
+from m23d_infer.config import get_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CARRIED = ROOT / "checkpoints" / "lite-m23d-last.pt"
+RECORDS = ROOT / "docs" / "training" / "lite-m23d"
+
+pytestmark = pytest.mark.skipif(not CARRIED.is_file(), reason="no training state is carried")
+
+
+@pytest.fixture(scope="module")
+def carried():
+    return load_checkpoint(CARRIED)
+
+
+def test_carried_state_resumes_into_a_fresh_lite_model(carried):
+    ts = carried.train_state
+    assert ts["version"] == TRAIN_STATE_VERSION
+    cfg = get_config("lite")
+    _check_same_network(carried, cfg, "resume")  # what `m23d train --config lite --resume` checks first
+    tcfg = TrainConfig.from_dict(ts["train_config"])
+    model = M23DTrainModel(carried.matcher, cfg, tcfg)
+    opt = make_optimizer(model, tcfg)
+    sched = make_scheduler(opt, tcfg)
+    prog = restore_training_state(carried, model, opt, sched)
+    assert prog.step == ts["step"] > 0
+    # every parameter has Adam moments, and the lr is the schedule's after the completed epochs
+    assert len(opt.state) == sum(1 for p in model.parameters() if p.requires_grad)
+    assert sched.last_epoch == prog.epoch
+    assert carried.provenance["steps"] == prog.step
+
+
+def test_committed_records_reach_the_carried_step(carried):
+    step = carried.train_state["step"]
+    with gzip.open(RECORDS / "train_log.jsonl.gz", "rt") as f:
+        steps = [json.loads(line)["step"] for line in f]
+    assert steps == list(range(1, step + 1)), "the committed train log must hold steps 1..N of the carried state"
+    config = json.loads((RECORDS / "train_config.json").read_text())
+    assert config["train"] == carried.train_state["train_config"]

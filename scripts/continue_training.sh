@@ -30,5 +30,4 @@ timeout -s INT -k 5m "${minutes}m" m23d train --config lite --data "$data" --out
 mkdir -p "$records"
 gzip -c "$run/train_log.jsonl" > "$records/train_log.jsonl.gz"
 cp "$run/val_log.jsonl" "$run/train_config.json" "$records/"
-cp "$run/last.pt" "$carried.tmp" && mv "$carried.tmp" "$carried"
-python -c "import torch; print('carried state at step', torch.load('$carried', weights_only=True)['train_state']['step'])"
+python -m m23d.train.carry "$run/last.pt" "$carried"   # without Adam's moments: ~23 MB instead of ~70

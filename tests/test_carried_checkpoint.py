@@ -39,9 +39,10 @@ def test_carried_state_resumes_into_a_fresh_lite_model(carried):
     sched = make_scheduler(opt, tcfg)
     prog = restore_training_state(carried, model, opt, sched)
     assert prog.step == ts["step"] > 0
-    # every parameter has Adam moments, and the lr is the schedule's after the completed epochs
-    assert len(opt.state) == sum(1 for p in model.parameters() if p.requires_grad)
+    # the lean copy carries no Adam moments (they start again); the lr is the schedule's after the completed epochs
+    assert len(opt.state) == 0
     assert sched.last_epoch == prog.epoch
+    assert opt.param_groups[0]["lr"] == pytest.approx(tcfg.lr * tcfg.lr_decay ** prog.epoch)
     assert carried.provenance["steps"] == prog.step
 
 
@@ -52,3 +53,7 @@ def test_committed_records_reach_the_carried_step(carried):
     assert steps == list(range(1, step + 1)), "the committed train log must hold steps 1..N of the carried state"
     config = json.loads((RECORDS / "train_config.json").read_text())
     assert config["train"] == carried.train_state["train_config"]
+
+
+def test_carried_file_stays_small():
+    assert CARRIED.stat().st_size < 25e6, "carry the lean copy: python -m m23d.train.carry RUN/last.pt " + str(CARRIED)

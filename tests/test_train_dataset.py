@@ -65,3 +65,16 @@ def test_sample_inputs_fit_the_matcher(toy):
     assert int(s.coarse_gt.img_nodes.max()) < img_coarse.shape[0]
     assert int(s.fine_gt.pixels.max()) < img_fine.shape[2] * img_fine.shape[3]
     assert int(s.fine_gt.points.max()) < pcd_fine.shape[0]
+
+
+def test_capped_split_spreads_over_every_scene(tmp_path):
+    from m23d_infer.errors import ConfigError
+
+    # five pairs, one scene each: a cap of 3 takes the first, the middle and the last scene, not the first three
+    toy5 = write_box_room_split(tmp_path / "toy5", num_train=5, num_val=0, height=64, width=64, num_points=300)
+    cfg = get_config("tiny")
+    capped = PairDataset(find_split(toy5, "train"), cfg, TrainConfig(), max_pairs=3)
+    assert [e["scene_name"] for e in capped.entries] == ["scene-000", "scene-002", "scene-004"]
+    assert len(PairDataset(find_split(toy5, "train"), cfg, TrainConfig(), max_pairs=50)) == 5
+    with pytest.raises(ConfigError, match="max_val_pairs"):
+        TrainConfig(max_val_pairs=0)

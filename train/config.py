@@ -60,7 +60,7 @@ class TrainConfig:
     aug_noise: float = 0.0025  # uniform +-noise (m) per coordinate
     calibration_pairs: int = 200  # training clouds used to calibrate the neighbour limits
     epoch_pairs: int | None = None  # pairs per epoch, drawn at random each epoch (None: the whole split)
-    max_val_pairs: int | None = None  # cap the per-epoch validation (None: whole split)
+    max_val_pairs: int | None = None  # cap the per-epoch validation, evenly spaced over the split (None: whole split)
     val_use_depth: bool = False  # validation masks image nodes by depth (False: RGB only, as m23d eval)
 
     # ---- ground truth (2D3D-MATR): a pixel and a point match when both hold ----
@@ -133,6 +133,8 @@ class TrainConfig:
             raise ConfigError(f"unknown rl_objective {self.rl_objective!r}; choose one of {', '.join(RL_OBJECTIVES)}")
         if self.epoch_pairs is not None and self.epoch_pairs < 1:
             raise ConfigError(f"epoch_pairs must be >= 1 or None, got {self.epoch_pairs}")
+        if self.max_val_pairs is not None and self.max_val_pairs < 1:
+            raise ConfigError(f"max_val_pairs must be >= 1 or None, got {self.max_val_pairs}")
         if self.epochs < 1:
             raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
         if self.max_steps is not None and self.max_steps < 1:

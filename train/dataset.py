@@ -127,7 +127,8 @@ class PairDataset(torch.utils.data.Dataset):
         matcher_cfg, train_cfg: configs.
         neighbor_limits: (K_0..K_S-1) (``calibrate``); may be set later.
         augment: apply the training augmentation (also needs ``train_cfg.augment``).
-        max_pairs: keep only the first ``max_pairs`` entries.
+        max_pairs: keep at most ``max_pairs`` entries, evenly spaced over the split (first and last
+            included), so a capped validation still sees every scene rather than the first one.
 
     Raises:
         DataError: no pairs in the split.
@@ -144,8 +145,9 @@ class PairDataset(torch.utils.data.Dataset):
     ):
         self.metadata = Path(metadata)
         self.entries = read_metadata(self.metadata)
-        if max_pairs is not None:
-            self.entries = self.entries[: int(max_pairs)]
+        if max_pairs is not None and int(max_pairs) < len(self.entries):
+            keep = np.linspace(0, len(self.entries) - 1, int(max_pairs)).round().astype(int)
+            self.entries = [self.entries[i] for i in keep]
         if not self.entries:
             raise DataError(f"{self.metadata} holds no pairs; nothing to train or validate on")
         self.root = metadata_root(self.metadata)

@@ -53,7 +53,7 @@ def train(
     points_cap: Optional[int] = typer.Option(None, "--points-cap", help="Stage-0 points per cloud (30000)."),
     checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", help="Steps between checkpoints (500)."),
     epoch_pairs: Optional[int] = typer.Option(None, "--epoch-pairs", help="Pairs per epoch, drawn at random (default: all)."),
-    max_val_pairs: Optional[int] = typer.Option(None, "--max-val-pairs", help="Validate on at most this many pairs."),
+    max_val_pairs: Optional[int] = typer.Option(None, "--max-val-pairs", help="Validate on at most this many pairs, evenly spaced over the split (every scene)."),
     device: Optional[str] = typer.Option(None, "--device", help="auto (CUDA when available) | cpu | cuda | cuda:N."),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (1 is fastest on a busy CPU)."),
     workers: Optional[int] = typer.Option(

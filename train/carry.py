@@ -10,23 +10,26 @@ from __future__ import annotations
 
 import argparse
 import os
-from pathlib import Path
+import sys
 
-import torch
+from m23d.models.checkpoint import load_checkpoint, save_checkpoint
+from m23d_infer.errors import M23DError, TrainingError
 
 
 def write_lean_copy(src: str | os.PathLike, dst: str | os.PathLike) -> int:
     """Write ``src`` (a resumable checkpoint) to ``dst`` without the optimiser's per-parameter state
-    (atomically); returns the step it holds."""
-    ckpt = torch.load(src, map_location="cpu", weights_only=True)
-    ts = ckpt.get("train_state")
+    (atomically); returns the step it holds.
+
+    Raises:
+        InputFileError, ModelFormatError: ``src`` is missing or no m23d checkpoint (``load_checkpoint``).
+        TrainingError: ``src`` holds no training state (an export-only checkpoint).
+    """
+    ckpt = load_checkpoint(src)
+    ts = ckpt.train_state
     if not isinstance(ts, dict) or "optimizer" not in ts:
-        raise SystemExit(f"error: {src} holds no training state to carry")
-    ts["optimizer"]["state"] = {}
-    dst = Path(dst)
-    tmp = dst.with_name(dst.name + ".tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, dst)
+        raise TrainingError(f"{src} holds no training state to carry; pass a run's last.pt")
+    lean = {**ts, "optimizer": {**ts["optimizer"], "state": {}}}
+    save_checkpoint(dst, ckpt.matcher, ckpt.neighbor_limits, ckpt.provenance, lean)
     return int(ts["step"])
 
 
@@ -35,7 +38,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("src", help="a run's last.pt")
     p.add_argument("dst", help="where the lean copy goes")
     args = p.parse_args(argv)
-    print(f"carried state at step {write_lean_copy(args.src, args.dst)} -> {args.dst}")
+    try:
+        step = write_lean_copy(args.src, args.dst)
+    except M23DError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"carried state at step {step} -> {args.dst}")
     return 0
 
 

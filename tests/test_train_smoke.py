@@ -414,3 +414,37 @@ def test_init_from_refuses_another_network_and_resume_together(toy, tmp_path):
         train(toy, tmp_path / "b", config="small", train_cfg=cfg, init_from=tmp_path / "a")
     with pytest.raises(ConfigError, match="not both"):
         train(toy, tmp_path / "a", config="tiny", train_cfg=cfg, init_from=tmp_path / "a", resume=tmp_path / "a")
+
+
+def test_lean_copy_drops_only_adams_moments_and_resumes(toy, tmp_path, capsys):
+    """`python -m m23d.train.carry`: the carried file is last.pt without the optimiser's per-parameter state;
+    a run resumes from it; a missing file or one without a training state is a one-line error (exit 2)."""
+    from m23d.models import load_checkpoint, save_checkpoint
+    from m23d.train.carry import main as carry_main, write_lean_copy
+
+    cfg = TrainConfig(epochs=2, mask_strategy="srlm", **FAST)
+    run = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg.replace(max_steps=2))
+    lean_path = tmp_path / "carried" / "lean.pt"
+    assert write_lean_copy(run.checkpoint, lean_path) == 2
+    full, lean = load_checkpoint(run.checkpoint), load_checkpoint(lean_path)
+    assert full.train_state["optimizer"]["state"] and lean.train_state["optimizer"]["state"] == {}
+    assert lean.train_state["optimizer"]["param_groups"] == full.train_state["optimizer"]["param_groups"]
+    assert _tensors_equal(full.matcher.state_dict(), lean.matcher.state_dict())
+    assert _tensors_equal(full.train_state["aux_model"], lean.train_state["aux_model"])
+    same = ("step", "epoch", "scheduler", "train_config", "reward_baseline")
+    assert all(lean.train_state[k] == full.train_state[k] for k in same)
+    as_text = lambda d: json.dumps(d, sort_keys=True)  # noqa: E731  (val metrics may be NaN: NaN != NaN)
+    assert as_text(lean.provenance) == as_text(full.provenance) and lean.neighbor_limits == full.neighbor_limits
+    assert lean_path.stat().st_size < run.checkpoint.stat().st_size
+
+    resumed = train(toy, tmp_path / "resumed", config="tiny", train_cfg=cfg.replace(max_steps=3), resume=lean_path)
+    assert resumed.step == 3 and load_checkpoint(resumed.checkpoint).train_state["optimizer"]["state"]
+
+    assert carry_main([str(tmp_path / "missing.pt"), str(tmp_path / "x.pt")]) == 2
+    save_checkpoint(tmp_path / "weights.pt", full.matcher, full.neighbor_limits, full.provenance)
+    with pytest.raises(TrainingError, match="no training state"):
+        write_lean_copy(tmp_path / "weights.pt", tmp_path / "x.pt")
+    assert carry_main([str(tmp_path / "weights.pt"), str(tmp_path / "x.pt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error: ") for line in err)
+    assert not (tmp_path / "x.pt").exists()

@@ -76,5 +76,7 @@ def test_capped_split_spreads_over_every_scene(tmp_path):
     capped = PairDataset(find_split(toy5, "train"), cfg, TrainConfig(), max_pairs=3)
     assert [e["scene_name"] for e in capped.entries] == ["scene-000", "scene-002", "scene-004"]
     assert len(PairDataset(find_split(toy5, "train"), cfg, TrainConfig(), max_pairs=50)) == 5
+    with pytest.raises(ConfigError, match="max_pairs"):
+        PairDataset(find_split(toy5, "train"), cfg, TrainConfig(), max_pairs=0)
     with pytest.raises(ConfigError, match="max_val_pairs"):
         TrainConfig(max_val_pairs=0)

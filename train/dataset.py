@@ -27,7 +27,7 @@ import torch
 
 from m23d_infer.config import MatcherConfig
 from m23d_infer.dataset import load_pair, metadata_root, read_metadata
-from m23d_infer.errors import DataError
+from m23d_infer.errors import ConfigError, DataError
 from m23d_infer.preprocess.image import prepare_image, resize_depth
 from m23d_infer.preprocess.patches import ImagePatches, PointPatches, image_node_valid, image_patches, partition_points
 from m23d_infer.preprocess.pyramid import PointPyramid, build_point_pyramid, voxel_downsample
@@ -131,6 +131,7 @@ class PairDataset(torch.utils.data.Dataset):
             included), so a capped validation still sees every scene rather than the first one.
 
     Raises:
+        ConfigError: ``max_pairs`` < 1.
         DataError: no pairs in the split.
     """
 
@@ -145,6 +146,8 @@ class PairDataset(torch.utils.data.Dataset):
     ):
         self.metadata = Path(metadata)
         self.entries = read_metadata(self.metadata)
+        if max_pairs is not None and int(max_pairs) < 1:
+            raise ConfigError(f"max_pairs must be >= 1 or None, got {max_pairs}")
         if max_pairs is not None and int(max_pairs) < len(self.entries):
             keep = np.linspace(0, len(self.entries) - 1, int(max_pairs)).round().astype(int)
             self.entries = [self.entries[i] for i in keep]

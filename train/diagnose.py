@@ -155,14 +155,13 @@ def diagnose(checkpoint: str | Path, metadata: str | Path, pairs: int = 20, wind
     cfg, matcher = ck.config, ck.matcher.eval()
     saved = (ck.train_state or {}).get("train_config")
     tcfg = (TrainConfig.from_dict(saved) if saved else TrainConfig()).resolve(cfg)
-    ds = PairDataset(metadata, cfg, tcfg, neighbor_limits=ck.neighbor_limits, augment=False)
+    ds = PairDataset(metadata, cfg, tcfg, neighbor_limits=ck.neighbor_limits, augment=False, max_pairs=pairs)
     thr = MetricConfig().inlier_threshold
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     rows = []
-    indices = np.unique(np.linspace(0, len(ds) - 1, min(pairs, len(ds))).round().astype(int))
-    for n, i in enumerate(indices):
-        s = ds.load(int(i))
+    for i in range(len(ds)):
+        s = ds.load(i)
         ic, imf, pc, pf = matcher(s.image, *s.points, *s.neighbors, *s.subsampling, *s.upsampling)
         g = s.coarse_gt
         truth = set(zip(g.img_nodes.tolist(), g.pcd_nodes.tolist()))
@@ -207,7 +206,7 @@ def diagnose(checkpoint: str | Path, metadata: str | Path, pairs: int = 20, wind
             row["cos_random_pairs"] = float((feats[gp] * pf[gq[torch.randperm(len(gq))]]).sum(1).mean())
         rows.append(row)
         if progress:
-            print(f"[diagnose] {n + 1}/{len(indices)}", file=sys.stderr, flush=True)
+            print(f"[diagnose] {i + 1}/{len(ds)}", file=sys.stderr, flush=True)
     keys = sorted({k for r in rows for k in r})
     mean = {k: float(np.nanmean([r.get(k, np.nan) for r in rows])) for k in keys}
     return {"checkpoint": str(checkpoint), "metadata": str(metadata), "pairs": len(rows), "window": window,

@@ -89,6 +89,14 @@ def save_checkpoint(
     return path
 
 
+def _unpickling_reason(exc: Exception) -> str:
+    """The one line of torch's (multi-paragraph) unpickling message that names what failed."""
+    text = str(exc)
+    _, marker, detail = text.partition("WeightsUnpickler error:")
+    detail = (detail if marker else text).split("Check the documentation")[0]
+    return " ".join(detail.split()) or type(exc).__name__
+
+
 def load_checkpoint(path: str | os.PathLike, *, weights_only: bool = True) -> Checkpoint:
     """Read and validate a checkpoint written by :func:`save_checkpoint`.
 
@@ -108,8 +116,10 @@ def load_checkpoint(path: str | os.PathLike, *, weights_only: bool = True) -> Ch
     try:
         data = torch.load(path, map_location="cpu", weights_only=weights_only)
     except pickle.UnpicklingError as exc:
+        reason = _unpickling_reason(exc)
+        foreign = weights_only and "global" in reason.lower()  # a pickled object the safe loader refuses
         hint = " (it holds objects other than tensors/plain values; load it with weights_only=False if you trust it)"
-        raise ModelFormatError(f"{path} could not be read as a checkpoint{hint if weights_only else ''}: {exc}") from None
+        raise ModelFormatError(f"{path} could not be read as a checkpoint{hint if foreign else ''}: {reason}") from None
     except Exception as exc:  # torch raises RuntimeError/EOFError/... for non-torch or truncated files
         raise ModelFormatError(f"{path} is not a readable torch checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(data, dict):

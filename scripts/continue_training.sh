@@ -25,7 +25,7 @@ fi
 # SIGINT at the deadline: the trainer finishes its step and saves last.pt at that step
 status=0
 timeout -s INT -k 5m "${minutes}m" m23d train --config lite --data "$data" --out "$run" --resume "$run" \
-  --max-steps 50000 --threads 1 --workers 1 --no-progress || status=$?
+  --max-steps 80000 --threads 1 --workers 1 --no-progress || status=$?
 [ "$status" = 0 ] || [ "$status" = 124 ] || { echo "error: training exited with $status" >&2; exit "$status"; }
 mkdir -p "$records"
 gzip -c "$run/train_log.jsonl" > "$records/train_log.jsonl.gz"

@@ -52,8 +52,10 @@ def test_missing_file(tmp_path):
 def test_not_a_torch_file(tmp_path):
     p = tmp_path / "junk.pt"
     p.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(ModelFormatError, match="not a readable torch checkpoint|could not be read"):
+    with pytest.raises(ModelFormatError, match="not a readable torch checkpoint|could not be read") as info:
         load_checkpoint(p)
+    message = str(info.value)  # one line naming what failed, not torch's paragraphs nor the trust hint
+    assert "\n" not in message and "weights_only" not in message and "Check the documentation" not in message
 
 
 def test_not_a_dict(tmp_path):

@@ -52,7 +52,19 @@ def test_surface_variation_tells_a_plane_from_a_corner():
 
 def test_diagnose_cli_finds_the_split(tiny_checkpoint, tmp_path, capsys):
     ckpt, meta = tiny_checkpoint
-    main([str(ckpt), "--data", str(meta.parent), "--pairs", "1", "--out", str(tmp_path / "d.json")])
+    assert main([str(ckpt), "--data", str(meta.parent), "--pairs", "1", "--out", str(tmp_path / "d.json")]) == 0
     assert "fine locality" in capsys.readouterr().out and (tmp_path / "d.json").is_file()
     with pytest.raises(SystemExit):
         main([str(ckpt), "--data", str(meta), "--split", "nosuch"])
+
+
+def test_diagnose_cli_reports_user_errors_in_one_line(tiny_checkpoint, tmp_path, capsys):
+    ckpt, meta = tiny_checkpoint
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    out = tmp_path / "d.json"
+    for argv in ([str(bad), "--data", str(meta.parent)], [str(ckpt), "--data", str(meta.parent), "--pairs", "0"]):
+        assert main([*argv, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and "Traceback" not in err and len(err.strip().splitlines()) == 1
+        assert not out.exists()

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from m23d_infer.errors import M23DError
 from m23d_infer.metrics import MetricConfig, inlier_ratio
 from m23d_infer.postprocess.matching import CoarseMatches, coarse_match, fine_match
 
@@ -234,7 +235,9 @@ def format_report(report: dict) -> str:
     ])
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
+    """The command line of the module docstring; a user error (bad checkpoint, bad data, ``--pairs 0``)
+    prints one ``error:`` line and returns 2."""
     from m23d.train.dataset import find_split
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -249,11 +252,16 @@ def main(argv=None) -> None:
     metadata = data if data.suffix == ".pkl" else find_split(data, args.split)
     if metadata is None:
         p.error(f"no {args.split} split in {data}")
-    report = diagnose(args.checkpoint, metadata, args.pairs, args.window)
+    try:
+        report = diagnose(args.checkpoint, metadata, args.pairs, args.window)
+    except M23DError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=1))
     print(format_report(report))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

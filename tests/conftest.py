@@ -1,4 +1,5 @@
-"""Shared fixtures: a random-initialised *tiny* m23d model exported to ONNX once per test session."""
+"""Shared fixtures: a random-initialised *tiny* m23d model exported to ONNX once per test session, and a tiny
+training checkpoint with a toy split for the report tools."""
 from __future__ import annotations
 
 import hashlib
@@ -89,3 +90,21 @@ def tiny_scene():
     image = (255 * cv2.resize(low, (160, 160), interpolation=cv2.INTER_CUBIC).clip(0, 1)).astype(np.uint8)
     K = np.array([[140.0, 0.0, 79.5], [0.0, 140.0, 79.5], [0.0, 0.0, 1.0]])
     return image, cloud.astype(np.float32), K
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """A random-initialised tiny training checkpoint (weights only) and a 2+2-scene toy metadata folder."""
+    import torch
+
+    from m23d.models import build_matcher, save_checkpoint
+    from m23d.models.example_inputs import default_neighbor_limits
+    from m23d.train.toy_data import write_box_room_split
+    from m23d_infer.config import tiny_config
+
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    folder = tmp_path_factory.mktemp("tiny_checkpoint")
+    ckpt = save_checkpoint(folder / "tiny.pt", build_matcher(cfg), default_neighbor_limits(cfg.points))
+    meta = write_box_room_split(folder / "toy", num_train=2, num_val=2, num_points=1500, seed=0)
+    return ckpt, meta

@@ -4,21 +4,7 @@ import math
 import pytest
 import torch
 
-from m23d.models import build_matcher, save_checkpoint
-from m23d.models.example_inputs import default_neighbor_limits
 from m23d.train.diagnose import diagnose, format_report, main
-from m23d.train.toy_data import write_box_room_split
-from m23d_infer.config import tiny_config
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    cfg = tiny_config()
-    torch.manual_seed(0)
-    folder = tmp_path_factory.mktemp("diag")
-    ckpt = save_checkpoint(folder / "tiny.pt", build_matcher(cfg), default_neighbor_limits(cfg.points))
-    meta = write_box_room_split(folder / "toy", num_train=1, num_val=2, num_points=1500, seed=0)
-    return ckpt, meta
 
 
 def test_diagnose_reports_every_quantity_in_range(tiny_checkpoint):

@@ -23,16 +23,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from m23d_infer.errors import M23DError
 from m23d_infer.metrics import MetricConfig, inlier_ratio
 from m23d_infer.postprocess.matching import CoarseMatches, coarse_match, fine_match
+from m23d.train.report_cli import run_report
 
 __all__ = ["diagnose", "main", "surface_variation", "format_report"]
 
@@ -252,15 +251,7 @@ def main(argv=None) -> int:
     metadata = data if data.suffix == ".pkl" else find_split(data, args.split)
     if metadata is None:
         p.error(f"no {args.split} split in {data}")
-    try:
-        report = diagnose(args.checkpoint, metadata, args.pairs, args.window)
-    except M23DError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    if args.out:
-        Path(args.out).write_text(json.dumps(report, indent=1))
-    print(format_report(report))
-    return 0
+    return run_report(lambda: diagnose(args.checkpoint, metadata, args.pairs, args.window), format_report, args.out)
 
 
 if __name__ == "__main__":

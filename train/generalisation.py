@@ -51,6 +51,7 @@ def generalisation(checkpoint: str | Path, data: str | Path, pairs: int = 60, sp
 
 
 def format_report(report: dict, splits=("train", "val")) -> str:
+    """A table of ``REPORTED`` for two splits of a :func:`generalisation` report, and their difference."""
     a, b = splits
     lines = [f"step {report['step']}, {report['pairs']} pairs per split", f"{'':16} {a:>9} {b:>9} {'diff':>9}"]
     for k in REPORTED:

@@ -41,7 +41,7 @@ def build(args):
     if args.checkpoint:
         ckpt = load_checkpoint(args.checkpoint)
         cfg, matcher, limits = ckpt.matcher.cfg, ckpt.matcher, ckpt.neighbor_limits
-        tcfg = TrainConfig.from_dict(ckpt.train_state["train_config"]) if ckpt.train_state else TrainConfig()
+        tcfg = TrainConfig.of_checkpoint(ckpt)
     else:
         cfg, ckpt = get_config(args.config), None
         tcfg, matcher = TrainConfig(mask_strategy=args.mask_strategy), build_matcher(cfg)

@@ -80,3 +80,15 @@ def test_capped_split_spreads_over_every_scene(tmp_path):
         PairDataset(find_split(toy5, "train"), cfg, TrainConfig(), max_pairs=0)
     with pytest.raises(ConfigError, match="max_val_pairs"):
         TrainConfig(max_val_pairs=0)
+
+
+def test_train_config_of_checkpoint_reads_the_saved_one_else_defaults(tiny_checkpoint, tmp_path):
+    from m23d.models import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(tiny_checkpoint[0])  # weights only: the defaults, resolved for its matcher config
+    assert TrainConfig.of_checkpoint(ck) == TrainConfig().resolve(ck.config)
+    saved = TrainConfig(mask_strategy="none", lr=3e-5)
+    path = save_checkpoint(tmp_path / "t.pt", ck.matcher, ck.neighbor_limits,
+                           train_state={"train_config": saved.to_dict()})
+    got = TrainConfig.of_checkpoint(load_checkpoint(path))
+    assert got == saved.resolve(ck.config) and got.lr == 3e-5 and got.mask_strategy == "none"

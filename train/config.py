@@ -192,6 +192,13 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
+    def of_checkpoint(cls, ckpt) -> "TrainConfig":
+        """The config a checkpoint (``m23d.models.Checkpoint``) was trained with, else the defaults,
+        resolved for its matcher config (the GT radii the training used)."""
+        saved = (ckpt.train_state or {}).get("train_config")
+        return (cls.from_dict(saved) if saved else cls()).resolve(ckpt.config)
+
+    @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         if not isinstance(d, dict):
             raise ConfigError(f"a train config must be a dict, got {type(d).__name__}")

@@ -153,8 +153,7 @@ def diagnose(checkpoint: str | Path, metadata: str | Path, pairs: int = 20, wind
 
     ck = load_checkpoint(checkpoint)
     cfg, matcher = ck.config, ck.matcher.eval()
-    saved = (ck.train_state or {}).get("train_config")
-    tcfg = (TrainConfig.from_dict(saved) if saved else TrainConfig()).resolve(cfg)
+    tcfg = TrainConfig.of_checkpoint(ck)
     ds = PairDataset(metadata, cfg, tcfg, neighbor_limits=ck.neighbor_limits, augment=False, max_pairs=pairs)
     thr = MetricConfig().inlier_threshold
     rng = np.random.default_rng(seed)

@@ -37,8 +37,7 @@ def generalisation(checkpoint: str | Path, data: str | Path, pairs: int = 60, sp
 
     ck = load_checkpoint(checkpoint)
     cfg = ck.config
-    saved = (ck.train_state or {}).get("train_config")
-    tcfg = (TrainConfig.from_dict(saved) if saved else TrainConfig()).resolve(cfg)
+    tcfg = TrainConfig.of_checkpoint(ck)
     model = M23DTrainModel(ck.matcher, cfg, tcfg)
     report: dict = {"step": (ck.train_state or {}).get("step"), "pairs": pairs}
     for split in splits:

@@ -1,30 +1,41 @@
 #!/usr/bin/env bash
 # Continue the default model's training run (lite, M23D) for MINUTES of wall clock, on a machine that
-# may have nothing but this repository: rebuild synth-v1w if it is missing (~21 min on 2 cores), restore
-# runs/lite-m23d from the carried state (checkpoints/README.md), train, then write the state and the
-# records back into the repository (checkpoints/, docs/training/lite-m23d/) for the next session.
+# may have nothing but this repository: build synth-v1x if it is missing (from synth-v1w's scenes when
+# that build is there, else from nothing), restore runs/lite-m23d-x from the carried state
+# (checkpoints/README.md) or, the first time, start it from lite-m23d's carried weights; train; then write
+# the state and the records back into the repository (checkpoints/, docs/training/lite-m23d-x/).
 # Usage: bash scripts/continue_training.sh MINUTES   (after scripts/setup.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 minutes=${1:?usage: continue_training.sh MINUTES}
-run=runs/lite-m23d
-records=docs/training/lite-m23d
-carried=checkpoints/lite-m23d-last.pt
-data=datasets/synth-v1w/metadata
+run=runs/lite-m23d-x
+records=docs/training/lite-m23d-x
+carried=checkpoints/lite-m23d-x-last.pt
+init=checkpoints/lite-m23d-last.pt   # lite-m23d at 59,626 steps on synth-v1w: the weights this run started from
+data=datasets/synth-v1x/metadata
 source .venv/bin/activate
 
-[ -f "$data/train.pkl" ] || m23d data synth-v1 datasets/synth-v1w --recipe synth-v1w --quiet
+if [ ! -f "$data/train.pkl" ]; then
+  reuse=()
+  [ -f datasets/synth-v1w/synth-v1w.json ] && reuse=(--reuse datasets/synth-v1w)
+  m23d data synth-v1 datasets/synth-v1x --recipe synth-v1x "${reuse[@]}" --quiet
+fi
+start=(--resume "$run")
 if [ ! -f "$run/last.pt" ]; then
-  [ -f "$carried" ] || { echo "error: no $run/last.pt and no carried state $carried" >&2; exit 2; }
   mkdir -p "$run"
-  cp "$carried" "$run/last.pt"
-  zcat "$records/train_log.jsonl.gz" > "$run/train_log.jsonl"
-  cp "$records/val_log.jsonl" "$run/val_log.jsonl"
-  echo "restored $run from $carried"
+  if [ -f "$carried" ]; then
+    cp "$carried" "$run/last.pt"
+    zcat "$records/train_log.jsonl.gz" > "$run/train_log.jsonl"
+    cp "$records/val_log.jsonl" "$run/val_log.jsonl"
+    echo "restored $run from $carried"
+  else  # the first session of this run: a fresh optimiser and schedule at lr 3e-5, the rest as lite-m23d
+    start=(--init-from "$init" --lr 3e-5)
+    echo "starting $run from $init"
+  fi
 fi
 # SIGINT at the deadline: the trainer finishes its step and saves last.pt at that step
 status=0
-timeout -s INT -k 5m "${minutes}m" m23d train --config lite --data "$data" --out "$run" --resume "$run" \
+timeout -s INT -k 5m "${minutes}m" m23d train --config lite --data "$data" --out "$run" "${start[@]}" \
   --max-steps 80000 --threads 1 --workers 1 --no-progress || status=$?
 [ "$status" = 0 ] || [ "$status" = 124 ] || { echo "error: training exited with $status" >&2; exit "$status"; }
 mkdir -p "$records"

@@ -17,15 +17,23 @@ from m23d.train.wrapper import M23DTrainModel
 from m23d_infer.config import get_config
 
 ROOT = Path(__file__).resolve().parents[1]
-CARRIED = ROOT / "checkpoints" / "lite-m23d-last.pt"
-RECORDS = ROOT / "docs" / "training" / "lite-m23d"
+#: the carried runs: the current one (lite-m23d-x) and the one whose weights it started from (lite-m23d)
+RUNS = ("lite-m23d", "lite-m23d-x")
 
-pytestmark = pytest.mark.skipif(not CARRIED.is_file(), reason="no training state is carried")
+
+def _carried_path(run: str) -> Path:
+    return ROOT / "checkpoints" / f"{run}-last.pt"
+
+
+@pytest.fixture(scope="module", params=[r for r in RUNS if _carried_path(r).is_file()] or
+                [pytest.param(None, marks=pytest.mark.skip(reason="no training state is carried"))])
+def run(request):
+    return request.param
 
 
 @pytest.fixture(scope="module")
-def carried():
-    return load_checkpoint(CARRIED)
+def carried(run):
+    return load_checkpoint(_carried_path(run))
 
 
 def test_carried_state_resumes_into_a_fresh_lite_model(carried):
@@ -46,14 +54,16 @@ def test_carried_state_resumes_into_a_fresh_lite_model(carried):
     assert carried.provenance["steps"] == prog.step
 
 
-def test_committed_records_reach_the_carried_step(carried):
+def test_committed_records_reach_the_carried_step(run, carried):
     step = carried.train_state["step"]
-    with gzip.open(RECORDS / "train_log.jsonl.gz", "rt") as f:
+    records = ROOT / "docs" / "training" / run
+    with gzip.open(records / "train_log.jsonl.gz", "rt") as f:
         steps = [json.loads(line)["step"] for line in f]
     assert steps == list(range(1, step + 1)), "the committed train log must hold steps 1..N of the carried state"
-    config = json.loads((RECORDS / "train_config.json").read_text())
+    config = json.loads((records / "train_config.json").read_text())
     assert config["train"] == carried.train_state["train_config"]
 
 
-def test_carried_file_stays_small():
-    assert CARRIED.stat().st_size < 25e6, "carry the lean copy: python -m m23d.train.carry RUN/last.pt " + str(CARRIED)
+def test_carried_file_stays_small(run):
+    path = _carried_path(run)
+    assert path.stat().st_size < 25e6, "carry the lean copy: python -m m23d.train.carry RUN/last.pt " + str(path)

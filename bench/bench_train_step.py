@@ -29,15 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def build(args):
     from m23d.models import build_matcher, load_checkpoint
     from m23d.train.config import TrainConfig
-    from m23d.train.dataset import PairDataset, find_split
+    from m23d.train.dataset import PairDataset, require_split
     from m23d.train.wrapper import M23DTrainModel
     from m23d_infer.config import get_config
-    from m23d_infer.errors import DataError
     from m23d_infer.preprocess.pyramid import calibrate_neighbor_limits
 
-    train_pkl = find_split(args.data, "train")
-    if train_pkl is None:
-        raise DataError(f"no train.pkl in {args.data}")
+    train_pkl = require_split(args.data, "train")
     if args.checkpoint:
         ckpt = load_checkpoint(args.checkpoint)
         cfg, matcher, limits = ckpt.matcher.cfg, ckpt.matcher, ckpt.neighbor_limits

@@ -92,3 +92,14 @@ def test_train_config_of_checkpoint_reads_the_saved_one_else_defaults(tiny_check
                            train_state={"train_config": saved.to_dict()})
     got = TrainConfig.of_checkpoint(load_checkpoint(path))
     assert got == saved.resolve(ck.config) and got.lr == 3e-5 and got.mask_strategy == "none"
+
+
+def test_require_split_names_what_is_missing(tmp_path):
+    from m23d.train.dataset import require_split
+    from m23d_infer.errors import DataError
+
+    (tmp_path / "metadata").mkdir()
+    (tmp_path / "metadata" / "val.pkl").write_bytes(b"")
+    assert require_split(tmp_path, "val") == tmp_path / "metadata" / "val.pkl"
+    with pytest.raises(DataError, match=r"no train\.pkl in .* \(nor in .*metadata\)"):
+        require_split(tmp_path, "train")

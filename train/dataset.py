@@ -119,6 +119,14 @@ def find_split(data: str | Path, split: str) -> Path | None:
     return None
 
 
+def require_split(data: str | Path, split: str) -> Path:
+    """:func:`find_split`, raising ``DataError`` (what was looked for, and where) when the split is missing."""
+    found = find_split(data, split)
+    if found is None:
+        raise DataError(f"no {split}.pkl in {data} (nor in {Path(data) / 'metadata'}); expected 2D3D-MATR metadata")
+    return found
+
+
 class PairDataset(torch.utils.data.Dataset):
     """The pairs of one metadata split as ``TrainSample`` s.
 

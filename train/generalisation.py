@@ -16,7 +16,6 @@ from pathlib import Path
 import torch
 
 from m23d.train.report_cli import run_report
-from m23d_infer.errors import DataError
 
 __all__ = ["generalisation", "main"]
 
@@ -31,7 +30,7 @@ def generalisation(checkpoint: str | Path, data: str | Path, pairs: int = 60, sp
     """
     from m23d.models import load_checkpoint
     from m23d.train.config import TrainConfig
-    from m23d.train.dataset import PairDataset, find_split
+    from m23d.train.dataset import PairDataset, require_split
     from m23d.train.trainer import validate
     from m23d.train.wrapper import M23DTrainModel
 
@@ -41,10 +40,7 @@ def generalisation(checkpoint: str | Path, data: str | Path, pairs: int = 60, sp
     model = M23DTrainModel(ck.matcher, cfg, tcfg)
     report: dict = {"step": (ck.train_state or {}).get("step"), "pairs": pairs}
     for split in splits:
-        pkl = find_split(data, split)
-        if pkl is None:
-            raise DataError(f"no {split}.pkl in {data} (nor in {Path(data) / 'metadata'})")
-        ds = PairDataset(pkl, cfg, tcfg, neighbor_limits=ck.neighbor_limits, augment=False, max_pairs=pairs)
+        ds = PairDataset(require_split(data, split), cfg, tcfg, neighbor_limits=ck.neighbor_limits, augment=False, max_pairs=pairs)
         report[split] = validate(model, ds, torch.device("cpu"), tcfg.val_use_depth, tcfg.seed)
     return report
 

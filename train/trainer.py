@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from m23d_infer.config import MatcherConfig, get_config
-from m23d_infer.errors import ConfigError, DataError, TrainingError
+from m23d_infer.errors import ConfigError, TrainingError
 from m23d_infer.metrics import aggregate, pair_metrics
 from m23d_infer.postprocess.matching import coarse_match, fine_match
 from m23d_infer.postprocess.pnp import solve_pnp
@@ -51,7 +51,7 @@ from m23d_infer.preprocess.pyramid import calibrate_neighbor_limits
 from m23d_infer.progress import progress_bar
 from m23d.models import build_matcher, load_checkpoint, save_checkpoint
 from m23d.train.config import TrainConfig
-from m23d.train.dataset import PairDataset, find_split
+from m23d.train.dataset import PairDataset, find_split, require_split
 from m23d.train.losses import coarse_matching_loss
 from m23d.train.wrapper import LOSS_TERMS, M23DTrainModel, StepContext, finite_terms
 
@@ -443,9 +443,7 @@ def train(
         train_cfg = train_cfg.resolve(cfg)
     tcfg = train_cfg or TrainConfig().resolve(cfg)
     out = Path(out)
-    train_pkl = find_split(data, "train")
-    if train_pkl is None:
-        raise DataError(f"no train.pkl in {data} (nor in {Path(data) / 'metadata'}); expected 2D3D-MATR metadata")
+    train_pkl = require_split(data, "train")
     val_pkl = find_split(data, "val")
 
     if resume is not None and init_from is not None:

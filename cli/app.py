@@ -13,17 +13,24 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="Register cam
 
 
 def _parse_distortion(text: Optional[str]):
+    """'k1,k2,p1,p2[,k3...]' -> checked (n,) float64 coefficients (m23d_infer's own check), or None."""
     if text is None:
         return None
-    import numpy as np
+    from m23d_infer.preprocess.validate import validate_distortion
 
     try:
         values = [float(v) for v in text.replace(",", " ").split()]
     except ValueError:
         raise fail(f"--distortion must be numbers like 'k1,k2,p1,p2[,k3]', got {text!r}") from None
-    if len(values) not in (4, 5, 8, 12, 14):
-        raise fail(f"--distortion takes 4, 5, 8, 12 or 14 OpenCV coefficients, got {len(values)}")
-    return np.asarray(values, dtype=np.float64)
+    return validate_distortion(values)
+
+
+def _check_overlay_path(path: Path) -> None:
+    """Refuse an overlay path OpenCV cannot write before the registration runs, not after it."""
+    import cv2
+
+    if not cv2.haveImageWriter(str(path)):
+        raise fail(f"--overlay {path}: OpenCV cannot write a picture with the extension {path.suffix!r}; use .png or .jpg")
 
 
 @app.command()
@@ -43,14 +50,22 @@ def register(
 ) -> None:
     """Estimate the camera pose T_cam_from_cloud of IMAGE in the frame of CLOUD; prints JSON."""
     from m23d_infer import Registrar
-    from m23d_infer.io.readers import read_cloud, read_depth, read_image, read_intrinsics
+    from m23d_infer.errors import IntrinsicsError
+    from m23d_infer.io.readers import read_camera, read_cloud, read_depth, read_image
 
     import warnings
 
     dist = _parse_distortion(distortion)
+    if overlay is not None:
+        _check_overlay_path(overlay)
     img = read_image(image)
     pts = read_cloud(cloud)
-    K = read_intrinsics(intrinsics)
+    K, camera_hw = read_camera(intrinsics)
+    if camera_hw is not None and min(camera_hw) > 0 and tuple(camera_hw) != img.shape[:2]:
+        raise IntrinsicsError(
+            f"{intrinsics} is the camera of a {camera_hw[1]}x{camera_hw[0]} image but {image} is "
+            f"{img.shape[1]}x{img.shape[0]}; pass the intrinsics of this image's camera at this size"
+        )
     dep = read_depth(depth, depth_scale) if depth is not None else None
     registrar = Registrar(model=model, num_threads=threads, seed=seed)
     with warnings.catch_warnings(record=True) as caught:
@@ -67,9 +82,13 @@ def register(
 
         from m23d_infer.overlay import draw_overlay
 
-        picture = draw_overlay(img, pts, K, result)
-        if not cv2.imwrite(str(overlay), picture[:, :, ::-1]):
-            raise fail(f"could not write the overlay to {overlay} (unknown extension or unwritable folder)")
+        picture = draw_overlay(img, pts, K, result, dist=dist)
+        try:
+            written = cv2.imwrite(str(overlay), picture[:, :, ::-1])
+        except cv2.error as exc:
+            raise fail(f"could not write the overlay to {overlay}: {exc}") from None
+        if not written:
+            raise fail(f"could not write the overlay to {overlay} (is the folder there and writable?)")
     if not result.success:
         raise typer.Exit(code=1)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -122,6 +123,55 @@ class MatchingConfig:
     min_inlier_ratio: float = 0.3  # inliers / correspondences
     min_inlier_coverage: float = 0.0  # acceptance rule: fraction of coverage_grid cells holding an inlier
     coverage_grid: int = 4  # inlier coverage counts the cells of a coverage_grid x coverage_grid image grid
+
+    def __post_init__(self) -> None:
+        _check_matching(self)
+
+
+#: Names accepted by ``MatchingConfig.pnp_method`` (m23d_infer.postprocess.pnp maps them to OpenCV's solvers).
+PNP_METHOD_NAMES = ("usac_magsac", "usac_default", "usac_accurate", "p3p", "ap3p", "epnp", "iterative", "sqpnp")
+
+#: The range each numeric MatchingConfig field must lie in: (low, high, low included, high included).
+_MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "coarse_topk": (1, float("inf"), True, False),
+    "coarse_max_distance": (0.0, 2.0, False, True),  # sqrt(2 - 2 cos) of unit descriptors is at most 2
+    "coarse_min_pairs": (0, float("inf"), True, False),
+    "fine_topk": (1, float("inf"), True, False),
+    "fine_min_score": (0.0, 1.0, True, False),
+    "pnp_reprojection_px": (0.0, float("inf"), False, False),
+    "pnp_iterations": (1, float("inf"), True, False),
+    "pnp_confidence": (0.0, 1.0, False, False),
+    "min_correspondences": (0, float("inf"), True, False),
+    "refine_radius_px": (0.0, float("inf"), True, False),  # 0 = off
+    "refine_min_radius_px": (0.0, float("inf"), False, False),
+    "refine_shrink": (0.0, 1.0, False, False),
+    "refine_inlier_factor": (0.0, float("inf"), False, False),
+    "min_inliers": (0, float("inf"), True, False),
+    "min_inlier_ratio": (0.0, 1.0, True, True),
+    "min_inlier_coverage": (0.0, 1.0, True, True),
+    "coverage_grid": (1, float("inf"), True, False),
+}
+
+
+def _check_matching(cfg: "MatchingConfig") -> None:
+    """ConfigError naming the first MatchingConfig field of the wrong type or outside its range."""
+    for f in dataclasses.fields(cfg):
+        value, default = getattr(cfg, f.name), f.default
+        if isinstance(default, str):
+            if value not in PNP_METHOD_NAMES:
+                raise ConfigError(f"unknown {f.name} {value!r}; choose one of {PNP_METHOD_NAMES}")
+            continue
+        integral = isinstance(default, int)
+        ok_type = isinstance(value, numbers.Integral if integral else numbers.Real)
+        if isinstance(value, bool) or not ok_type:
+            kind = "an integer" if integral else "a number"
+            raise ConfigError(f"matching setting {f.name} must be {kind}, got {value!r}")
+        low, high, low_in, high_in = _MATCHING_RANGES[f.name]
+        above = value >= low if low_in else value > low
+        below = value <= high if high_in else value < high
+        if not (above and below):  # NaN fails both
+            span = f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+            raise ConfigError(f"matching setting {f.name} must lie in {span}, got {value!r}")
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ A split is a pickle holding a list of dicts, one per image-cloud pair::
     {"scene_name": str,                # e.g. "chess" or "scene-0003"
      "image_file": str,                # colour PNG, relative to the data root
      "depth_file": str,                # depth PNG in millimetres (uint16, 0 = none), same size as the image
-     "cloud_file": str,                # .npy (N, 3) float32 point cloud, its own frame (m)
+     "cloud_file": str,                # .npy (N, 3) point cloud, its own frame (m)
      "overlap": float,                 # see m23d.data.prepare.compute_overlap
      "cloud_to_image": (4, 4) array}   # T_cam_from_cloud: x_cam = R p + t
 
@@ -50,7 +50,7 @@ class Pair:
     Attributes:
         image: (H, W, 3) uint8 RGB.
         depth: (H, W) float32 z-depth (m), 0 = no depth.
-        cloud: (N, 3) float32 points in the cloud's own frame (m).
+        cloud: (N, 3) float64 points in the cloud's own frame (m).
         K: (3, 3) float64 intrinsics of ``image``.
         T_cam_from_cloud: (4, 4) float64 ground truth, x_cam = R p + t.
         scene_name, image_file, cloud_file: from the metadata entry.
@@ -86,6 +86,21 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         except OSError:
             pass
         raise
+
+
+def check_writable(path: str | os.PathLike) -> None:
+    """Raise InputFileError now if ``path`` cannot be written (a folder, or no permission), so that a long
+    run does not find out at its end. Creates the missing parent folders, as the writers do."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputFileError(f"{path} is a folder; pass a file name to write")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".check", dir=path.parent)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise InputFileError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _umask() -> int:
@@ -161,12 +176,19 @@ def read_metadata(path: str | os.PathLike) -> list[dict]:
         missing = [k for k in METADATA_KEYS if k not in e]
         if missing:
             raise DataError(f"{path}: entry {i} lacks the keys {missing} (2D3D-MATR format needs {list(METADATA_KEYS)})")
-        T = np.asarray(e["cloud_to_image"], dtype=np.float64)
+        try:
+            T = np.asarray(e["cloud_to_image"], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise DataError(f"{path}: entry {i} cloud_to_image must be a finite 4x4 matrix of numbers, "
+                            f"got {e['cloud_to_image']!r:.80}") from None
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DataError(f"{path}: entry {i} cloud_to_image must be a finite 4x4 matrix, got shape {T.shape}")
         entry = dict(e)
         entry["cloud_to_image"] = T
-        entry["overlap"] = float(e["overlap"])
+        try:
+            entry["overlap"] = float(e["overlap"])
+        except (TypeError, ValueError):
+            raise DataError(f"{path}: entry {i} overlap must be a number, got {e['overlap']!r:.80}") from None
         for k in ("scene_name", "image_file", "depth_file", "cloud_file"):
             entry[k] = str(e[k])
         out.append(entry)

@@ -14,7 +14,7 @@ image's depth (used to mask image patches). The depth is always used by the
 metric (Inlier Ratio), never by a registrar that was not given it.
 
 Registration Recall uses the returned pose whatever ``success`` says (as
-published: RANSAC's pose is scored even when few inliers support it), except when the
+published: the pose is scored even when the acceptance rule rejects it), except when the
 registrar found no pose at all (``Registration.pose_found`` False: its identity
 placeholder is not an estimate), which is a failure. (Fragments live in a camera frame near the image's
 camera, so an identity "estimate" would otherwise register some pairs.)
@@ -31,7 +31,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from m23d_infer.dataset import atomic_write_bytes, check_files, load_pair, metadata_root, read_metadata, subsample
+from m23d_infer.dataset import atomic_write_bytes, check_files, check_writable, load_pair, metadata_root, read_metadata, subsample
 from m23d_infer.errors import DataError, M23DError
 from m23d_infer.graph import ModelInfo
 from m23d_infer.metrics import MetricConfig, PairMetrics, SummaryRow, aggregate, pair_metrics
@@ -179,8 +179,11 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
     Raises:
         DataError: the metadata is invalid, or refers to a missing file (the first one is named;
             all files are checked before the first registration).
+        InputFileError: ``out_json`` cannot be written (checked before the first registration too).
     """
     t0 = time.perf_counter()
+    if out_json is not None:
+        check_writable(out_json)
     entries = subsample(read_metadata(metadata_path), every, limit)
     if not entries:
         raise DataError(f"{metadata_path} holds no pairs")

@@ -4,7 +4,7 @@
   cloud point x_i) with ``||T* x_i - K^-1(y_i)|| < 5 cm``, where ``T*`` is the
   ground-truth T_cam_from_cloud and ``K^-1(y_i)`` back-projects the pixel with the
   image's depth at the nearest pixel centre (``round(u), round(v)``). A pixel outside
-  the image or without depth (0 < z <= max valid depth fails) counts as an outlier.
+  the image or without a valid depth there (finite and > 0) counts as an outlier.
   A pair without correspondences has IR = 0.
 * **Feature Matching Recall (FMR)**: fraction of pairs with IR >= 0.1 (DESIGN §7;
   the paper's formula writes ">", the difference only matters at exactly 0.1).

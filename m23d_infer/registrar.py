@@ -13,9 +13,9 @@ import numpy as np
 from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
 from m23d_infer.postprocess.matching import coarse_match, fine_match
-from m23d_infer.postprocess.pnp import PnPResult, reprojection_errors, solve_pnp
-from m23d_infer.postprocess.refine import refine_pose, refine_radii
-from m23d_infer.preprocess.image import prepare_image
+from m23d_infer.postprocess.pnp import PnPResult, reprojection_errors, required_correspondences, solve_pnp
+from m23d_infer.postprocess.refine import refine_pose
+from m23d_infer.preprocess.image import prepare_image, resize_depth
 from m23d_infer.preprocess.patches import image_node_valid, image_patches, partition_points
 from m23d_infer.preprocess.pyramid import build_point_pyramid, voxel_downsample
 from m23d_infer.preprocess.validate import (
@@ -121,7 +121,6 @@ class Registrar:
         self.max_points = int(max_points)
         h, w = self.config.image_size()
         self.image_patches = image_patches(h, w, self.config.patches)
-        refine_radii(self.config.matching)  # a bad refine_* setting is a ConfigError now, not at the first pose
 
     def register(
         self,
@@ -191,7 +190,7 @@ class Registrar:
         pixels[:, 0] = (fine.pixels[:, 0] + 0.5) / sx - 0.5
         pixels[:, 1] = (fine.pixels[:, 1] + 0.5) / sy - 0.5
         inliers = np.asarray(pnp.inliers, dtype=bool)
-        need = max(int(cfg.matching.min_correspondences), 4)
+        need = required_correspondences(cfg.matching)
         pnp_reason = pnp.reason
         if len(fine) < need:
             pnp_reason = (
@@ -213,7 +212,7 @@ class Registrar:
         return Registration(
             T_cam_from_cloud=T,
             pixels=pixels,
-            points=np.asarray(points_out, dtype=np.float32),
+            points=np.asarray(points_out, dtype=np.float64),
             scores=np.asarray(fine.scores, dtype=np.float32),
             inliers=inliers,
             success=success,
@@ -232,7 +231,7 @@ class Registrar:
         check_cloud_extent(pts)
         centre = None
         if float(np.abs(pts).max()) > RECENTRE_ABOVE:
-            centre = np.round(pts.mean(axis=0))
+            centre = np.round(np.median(pts, axis=0))  # the median: a few stray far points cannot pull it off the scene
             pts = pts - centre
         points0 = voxel_downsample(pts, cfg.points.voxel_size)
         del pts
@@ -264,7 +263,7 @@ class Registrar:
         return Registration(
             T_cam_from_cloud=np.eye(4),
             pixels=np.zeros((0, 2)),
-            points=np.zeros((0, 3), np.float32),
+            points=np.zeros((0, 3)),
             scores=np.zeros(0, np.float32),
             inliers=np.zeros(0, bool),
             success=False,
@@ -283,19 +282,16 @@ class Registrar:
         return t
 
     def _resize_depth(self, depth: np.ndarray | None, image_hw: tuple[int, int]) -> np.ndarray | None:
+        """The image's (H, W) depth (m) checked against the image and resized to the model's size."""
         if depth is None:
             return None
-        import cv2
-
         try:
             depth = np.asarray(depth, dtype=np.float32)
         except (TypeError, ValueError) as exc:
             raise InputShapeError(f"depth must be a numeric (H, W) array in metres: {exc}") from None
         if depth.shape != tuple(image_hw):
             raise InputShapeError(f"depth has shape {depth.shape} but the image is {tuple(image_hw)}; pass the image's own depth")
-        h, w = self.config.image_size()
-        depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
-        return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        return resize_depth(np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0), self.config.image_size())
 
     def _refine(self, pnp: PnPResult, out: dict, points0: np.ndarray, pixels: np.ndarray, matched_points: np.ndarray,
                 K: np.ndarray, dist: np.ndarray | None) -> PnPResult:

@@ -21,9 +21,10 @@ class Registration:
             frame: x_cam = R @ p + t. Identity when ``success`` is False and no pose was found.
         R, t: (3, 3) and (3,) views of the same transform.
         pixels: (K, 2) float64 (u, v) correspondences in the *input* image's pixel coordinates.
-        points: (K, 3) float32 their 3-D points in the cloud frame (m).
+        points: (K, 3) float64 their 3-D points in the cloud frame (m).
         scores: (K,) fine matching scores in [0, 1].
-        inliers: (K,) bool, RANSAC inliers of the final pose.
+        inliers: (K,) bool, RANSAC inliers of the pose found (of a discarded pose when ``pose_found``
+            is False, e.g. one the mirror check refused).
         success: True only when a pose passed the acceptance rule; see ``reason`` otherwise.
         pose_found: RANSAC produced a pose (it may still have been rejected: ``success`` False);
             when False, ``T_cam_from_cloud`` is the identity placeholder, not an estimate.

@@ -473,6 +473,7 @@ def test_cli(case: Case, env, cli_shared_registrar):
 # --------------------------------------------------------------------------- API-only (arrays, arguments)
 API_ONLY = [
     ("image_none", dict(image=None), InputShapeError, "None"),
+    ("image_ragged_list", dict(image=[[0, 0, 1], [1, 2]]), InputShapeError, "not an array"),
     ("image_chw", dict(image=np.zeros((3, 160, 160), np.uint8)), InputShapeError, "transpose"),
     ("image_5_channels", dict(image=np.zeros((160, 160, 5), np.uint8)), InputShapeError, "channels"),
     ("image_float_0_255", dict(image=np.full((160, 160, 3), 200.0)), InputShapeError, "divide by 255"),
@@ -484,6 +485,8 @@ API_ONLY = [
     ("cloud_complex", dict(cloud=np.ones((10, 3), complex)), InputShapeError, "numeric"),
     ("cloud_1d", dict(cloud=np.zeros(30)), InputShapeError, "2-D"),
     ("cloud_ragged_list", dict(cloud=[[0, 0, 1], [1, 2]]), InputShapeError, "array|numeric"),
+    ("cloud_3xN", dict(cloud=np.zeros((3, 500))), InputShapeError, "transpose"),
+    ("cloud_4xN_homogeneous", dict(cloud=np.ones((4, 500))), InputShapeError, "transpose"),
     ("cloud_astronomic", dict(cloud=np.r_[np.zeros((20, 3)), [[1e300, 0, 0]]]), InputShapeError, "farther than"),
     ("K_strings", dict(K=[["a"] * 3] * 3), IntrinsicsError, "numeric"),
     ("K_none", dict(K=None), IntrinsicsError, "3x3"),
@@ -550,19 +553,26 @@ def test_large_image_K_scaled():
 def test_far_from_origin_cloud_is_recentred(tiny_registrar, tiny_scene):
     """A geo-referenced float64 cloud (1e6 m offsets) gives the same registration, moved back."""
     image, cloud, K = tiny_scene
-    c0 = np.round(cloud.astype(np.float64).mean(axis=0))
+    c0 = np.round(np.median(cloud.astype(np.float64), axis=0))  # the registrar re-centres on the median
     local = cloud.astype(np.float64) - c0
     offset = np.array([4.0e6, -2.5e6, 1.0e5])
     near = tiny_registrar.register(image, local, K)
     far = tiny_registrar.register(image, local + c0 + offset, K)
     assert far.success == near.success and far.num_correspondences == near.num_correspondences
     np.testing.assert_array_equal(far.pixels, near.pixels)
-    np.testing.assert_allclose(far.points.astype(np.float64), near.points + c0 + offset, atol=0.5)
+    assert far.points.dtype == np.float64  # float32 would round 4e6 m to 0.25-0.5 m steps
+    np.testing.assert_allclose(far.points, near.points + c0 + offset, rtol=0, atol=1e-6)
     if near.success:
         p = near.points[:5].astype(np.float64)
         cam_near = p @ near.R.T + near.t
         cam_far = (p + c0 + offset) @ far.R.T + far.t
         np.testing.assert_allclose(cam_far, cam_near, atol=1e-6)
+
+    # a few stray points far away (0.4 % of the cloud, under the extent check's trim) do not move the centre
+    # off the scene (a mean would land ~4e6 m away, where float32 keeps 0.25 m steps of the scene)
+    stray = np.vstack([local + c0 + offset, np.full((len(local) // 250 + 1, 3), 1.0e9)])
+    points0, centre = tiny_registrar._prepare_cloud(stray)
+    np.testing.assert_allclose(centre, c0 + offset, atol=1.0)
 
 
 _MEMORY_SCRIPT = textwrap.dedent("""

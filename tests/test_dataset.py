@@ -80,6 +80,13 @@ def test_bad_metadata(tmp_path):
         pickle.dump([e], f)
     with pytest.raises(DataError, match="cloud_to_image"):
         read_metadata(tmp_path / "keys.pkl")
+    for key, value, match in (("overlap", None, "overlap must be a number"),
+                              ("cloud_to_image", "eye", "4x4 matrix"),
+                              ("cloud_to_image", [[1, 0], [0, 1, 0]], "4x4 matrix")):
+        with open(tmp_path / "values.pkl", "wb") as f:
+            pickle.dump([{**_entry(), key: value}], f)
+        with pytest.raises(DataError, match=match):
+            read_metadata(tmp_path / "values.pkl")
     with open(tmp_path / "evil.pkl", "wb") as f:
         pickle.dump([_Evil()], f)
     with pytest.raises(InputFileError, match="refusing"):
@@ -99,7 +106,7 @@ def test_load_pair(tmp_path):
     assert p.image.shape == (6, 8, 3) and p.image.dtype == np.uint8 and p.image[0, 0, 0] == 200 and p.image[0, 0, 2] == 0
     assert p.depth.dtype == np.float32 and p.depth[2, 2] == pytest.approx(1.5)
     assert p.depth[0, 0] == 0 and p.depth[0, 1] == 0  # 65535 and 0 mean no depth
-    assert p.cloud.shape == (50, 3) and p.cloud.dtype == np.float32
+    assert p.cloud.shape == (50, 3) and p.cloud.dtype == np.float64
     assert p.K[0, 0] == 10 and "chess" in cache
     np.testing.assert_array_equal(p.T_cam_from_cloud, entries[1]["cloud_to_image"])
     assert p.scene_name == "chess" and p.overlap == pytest.approx(0.51)

@@ -122,6 +122,19 @@ def test_missing_file_is_named_before_any_registration(split, tmp_path):
     assert res.exit_code == 2 and "fragment-999.npy" in res.output and "Traceback" not in res.output
 
 
+def test_an_unwritable_out_file_is_refused_before_any_registration(split, tmp_path):
+    from m23d_infer.errors import InputFileError
+
+    stub = StubRegistrar(split)
+    (tmp_path / "a-folder").mkdir()
+    with pytest.raises(InputFileError, match="is a folder"):
+        evaluate(split, stub, progress=False, out_json=tmp_path / "a-folder")
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(InputFileError, match="cannot write"):
+        evaluate(split, stub, progress=False, out_json=tmp_path / "a-file" / "results.json")
+    assert stub.calls == 0
+
+
 def test_evaluate_with_the_real_registrar_runs(tiny_registrar, tmp_path):
     """The real Registrar (random tiny model, 160x160) over a tiny square synthetic split: plumbing only."""
     recipe = BenchmarkRecipe(name="eval-real", scenes=(0, 0, 1), frames_per_sequence=50, height=40, width=40)

@@ -1,4 +1,6 @@
 """Pose-guided refinement (m23d_infer.postprocess.refine) on synthetic descriptors with a known pose."""
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -128,10 +130,23 @@ def test_registrar_reports_the_refined_pose_with_its_inliers(tiny_model_path, ti
     assert np.array_equal(a.inliers, (err < on.config.matching.pnp_reprojection_px) & (z > 0))
 
 
-def test_registrar_refuses_a_model_with_bad_refine_settings(tiny_model_path, tmp_path):
+def test_a_bad_refine_setting_is_refused_before_a_model_is_written_or_run(tiny_model_path, tmp_path):
+    import onnx
+
     from m23d.export import copy_with_matching
     from m23d_infer import Registrar
+    from m23d_infer.errors import ModelFormatError
+    from m23d_infer.graph_io import META_CONFIG
 
-    bad = copy_with_matching(tiny_model_path, tmp_path / "bad.onnx", {"refine_shrink": 1.0})
     with pytest.raises(ConfigError, match="refine_shrink"):
-        Registrar(bad)
+        copy_with_matching(tiny_model_path, tmp_path / "bad.onnx", {"refine_shrink": 1.0})
+    assert not (tmp_path / "bad.onnx").exists()
+    # a model whose metadata was edited by hand: refused at load, naming the setting
+    model = onnx.load(str(tiny_model_path))
+    entry = next(p for p in model.metadata_props if p.key == META_CONFIG)
+    cfg = json.loads(entry.value)
+    cfg["matching"]["refine_shrink"] = 1.0
+    entry.value = json.dumps(cfg)
+    onnx.save(model, str(tmp_path / "edited.onnx"))
+    with pytest.raises(ModelFormatError, match="refine_shrink"):
+        Registrar(tmp_path / "edited.onnx")

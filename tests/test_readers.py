@@ -108,7 +108,16 @@ def test_cloud_round_trips(tmp_path):
     np.testing.assert_allclose(rd.read_cloud(tmp_path / "c.txt"), pts, atol=1e-6)
     np.save(tmp_path / "c.npy", pts.astype(np.float64))
     out = rd.read_cloud(tmp_path / "c.npy")
-    assert out.dtype == np.float32 and out.shape == (50, 3)
+    assert out.dtype == np.float64 and out.shape == (50, 3)
+
+
+def test_geo_referenced_cloud_keeps_its_precision(tmp_path):
+    """UTM-like coordinates (~5e6 m) survive reading to the millimetre (float32 would step by 0.5 m)."""
+    pts = np.random.default_rng(2).uniform(0, 5, size=(40, 3)) + [512345.678, 5123456.789, 312.5]
+    rd.write_cloud_ply(tmp_path / "utm.ply", pts)
+    np.save(tmp_path / "utm.npy", pts)
+    for name in ("utm.ply", "utm.npy"):
+        np.testing.assert_allclose(rd.read_cloud(tmp_path / name), pts, rtol=0, atol=1e-6)
 
 
 def test_cloud_errors(tmp_path):

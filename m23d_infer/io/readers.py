@@ -5,7 +5,7 @@ Every failure raises ``InputFileError`` naming the file and what is wrong
 content); no traceback from OpenCV, Open3D or numpy leaks out.
 
 Conventions: images come back RGB(A) (OpenCV's BGR is converted), 16-bit kept;
-depth in metres (float32, 0 = missing); clouds (N, 3) float32 metres; K (3, 3)
+depth in metres (float32, 0 = missing); clouds (N, 3) float64 metres; K (3, 3)
 float64 pixels; poses (4, 4) float64.
 """
 from __future__ import annotations
@@ -167,9 +167,11 @@ def _load_text(p: Path) -> np.ndarray:
 
 
 def read_cloud(path) -> np.ndarray:
-    """Read a point cloud as (N, 3) float32 (m): .ply/.pcd via Open3D, .xyz/.txt text (x y z [...]), .npy (N, >=3).
+    """Read a point cloud as (N, 3) float64 (m, the file's frame): .ply/.pcd via Open3D, .xyz/.txt text
+    (x y z [...]), .npy (N, >=3).
 
-    Extra columns (colours, normals) are ignored.
+    Extra columns (colours, normals) are ignored. float64, so that geo-referenced coordinates (e.g. UTM,
+    ~1e6 m, where float32 steps are 0.06-0.5 m) keep their precision until the runtime re-centres them.
     """
     p = _check_file(path, CLOUD_EXTENSIONS)
     ext = p.suffix.lower()
@@ -195,7 +197,7 @@ def read_cloud(path) -> np.ndarray:
         raise InputFileError(f"{p}: contains no points")
     if not np.issubdtype(pts.dtype, np.number):
         raise InputFileError(f"{p}: point coordinates must be numbers, got dtype {pts.dtype}")
-    return np.ascontiguousarray(pts[:, :3], dtype=np.float32)
+    return np.ascontiguousarray(pts[:, :3], dtype=np.float64)
 
 
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,

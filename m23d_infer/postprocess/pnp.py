@@ -23,15 +23,15 @@ Pixels: OpenCV convention, (u, v) integer = pixel centre, in the frame of K.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-from m23d_infer.config import MatchingConfig
+from m23d_infer.config import PNP_METHOD_NAMES, MatchingConfig
 from m23d_infer.errors import ConfigError
 
-__all__ = ["PnPResult", "solve_pnp", "PNP_METHODS", "reprojection_errors"]
+__all__ = ["PnPResult", "solve_pnp", "PNP_METHODS", "reprojection_errors", "required_correspondences"]
 
 _USAC = {
     "usac_magsac": (cv2.SCORE_METHOD_MAGSAC, cv2.LOCAL_OPTIM_SIGMA),
@@ -45,8 +45,9 @@ _CLASSIC = {
     "iterative": cv2.SOLVEPNP_ITERATIVE,
     "sqpnp": cv2.SOLVEPNP_SQPNP,
 }
-#: Names accepted by ``MatchingConfig.pnp_method``.
-PNP_METHODS = tuple(_USAC) + tuple(_CLASSIC)
+#: Names accepted by ``MatchingConfig.pnp_method`` (the config checks them; this maps each to a solver).
+PNP_METHODS = PNP_METHOD_NAMES
+assert set(PNP_METHODS) == set(_USAC) | set(_CLASSIC), "PNP_METHOD_NAMES and the solvers here disagree"
 #: The mirror check runs when fewer than this fraction of the correspondences are inliers ...
 MIRROR_CHECK_BELOW = 0.5
 #: ... and fails the pose when the mirrored cloud has more than this many times its inliers.
@@ -78,7 +79,6 @@ class PnPResult:
     success: bool
     reason: str = ""
     method: str = ""
-    num_iterations: int = field(default=0, repr=False)
 
     @property
     def num_inliers(self) -> int:
@@ -143,6 +143,11 @@ def _ransac(method, obj, img, K, dist, cfg: MatchingConfig, seed: int):
     return bool(ok), rvec, tvec, (np.zeros(0, np.int64) if inl is None else np.asarray(inl).reshape(-1))
 
 
+def required_correspondences(cfg: MatchingConfig) -> int:
+    """The fewest correspondences a pose is fitted from: ``min_correspondences``, and PnP's 4 at least."""
+    return max(int(cfg.min_correspondences), 4)
+
+
 def solve_pnp(
     pixels: np.ndarray,
     points: np.ndarray,
@@ -182,7 +187,7 @@ def solve_pnp(
     n = len(img)
     if len(obj) != n:
         return _fail(max(n, len(obj)), f"{n} pixels but {len(obj)} points", method)
-    need = max(int(cfg.min_correspondences), 4)
+    need = required_correspondences(cfg)
     if n < need:
         return _fail(n, f"{n} correspondences; at least {need} are needed", method)
     bad = _degenerate(img, obj)

@@ -1,7 +1,8 @@
 """Pose-guided refinement: re-match the fine descriptors around the projections of the current pose.
 
 RANSAC's pose is only as precise as the correspondences behind it, and fine matching picks one
-pixel per point inside a whole coarse patch (up to 40 x 40 px). With a pose in hand the search can
+pixel per point inside a whole coarse patch (up to ``cell_px * 2**(image_levels - 1)`` px across: 40 for
+`lite`, 80 for `small`). With a pose in hand the search can
 be local instead: every stage-0 point that the pose puts in the image and in front of the surface
 is matched to the pixel of highest descriptor similarity within ``radius`` px of its projection,
 and the pose is re-fitted (Levenberg-Marquardt) to the matches within ``inlier_factor * radius``
@@ -22,7 +23,6 @@ import cv2
 import numpy as np
 
 from m23d_infer.config import MatchingConfig
-from m23d_infer.errors import ConfigError
 
 __all__ = ["RefinedPose", "refine_pose", "refine_radii", "guided_matches"]
 
@@ -65,17 +65,9 @@ class RefinedPose:
 def refine_radii(cfg: MatchingConfig) -> tuple[float, ...]:
     """The search radii (px): ``refine_radius_px`` shrunk by ``refine_shrink`` down to
     ``refine_min_radius_px`` (that one included); () when ``refine_radius_px`` is 0 (off)."""
-    r, out = float(cfg.refine_radius_px), []
-    if not (0.0 < float(cfg.refine_shrink) < 1.0):
-        raise ConfigError(f"refine_shrink must lie in (0, 1), got {cfg.refine_shrink!r}")
-    if not float(cfg.refine_inlier_factor) > 0.0:
-        raise ConfigError(f"refine_inlier_factor must be > 0, got {cfg.refine_inlier_factor!r}")
-    if not np.isfinite(r) or r < 0:
-        raise ConfigError(f"refine_radius_px must be >= 0 (0 = off), got {cfg.refine_radius_px!r}")
+    r, out = float(cfg.refine_radius_px), []  # MatchingConfig has checked the ranges
     if r == 0:
         return ()
-    if not float(cfg.refine_min_radius_px) > 0.0:
-        raise ConfigError(f"refine_min_radius_px must be > 0, got {cfg.refine_min_radius_px!r}")
     floor = min(float(cfg.refine_min_radius_px), r)
     while r > floor + 1e-9:
         out.append(r)

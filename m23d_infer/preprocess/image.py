@@ -55,14 +55,22 @@ class PreparedImage:
     original_hw: tuple[int, int] = (0, 0)
 
 
+def _image_array(image) -> np.ndarray:
+    """``np.asarray(image)``; InputShapeError for None or what is no array (e.g. a ragged nested list)."""
+    if image is None:
+        raise InputShapeError("the image is None (was the file read?)")
+    try:
+        return np.asarray(image)
+    except (TypeError, ValueError) as exc:
+        raise InputShapeError(f"the image is not an array: {exc}") from None
+
+
 def to_float_image(image) -> np.ndarray:
     """HxW, HxWx1, HxWx3 (RGB) or HxWx4 (RGBA) uint8/uint16/float -> (H, W, C) float32 in [0, 1], C in {1, 3}.
 
     Floats must already be in [0, 1]. Alpha is dropped.
     """
-    if image is None:
-        raise InputShapeError("the image is None (was the file read?)")
-    img = np.asarray(image)
+    img = _image_array(image)
     if img.ndim not in (2, 3):
         raise InputShapeError(
             f"the image must be HxW (grey), HxWx3 (RGB) or HxWx4 (RGBA); got {img.ndim}-D shape {img.shape}"
@@ -128,8 +136,8 @@ def _shrink_large_integer_image(image, th: int, tw: int):
     Only when the float copy would exceed ``_NATIVE_RESIZE_BYTES``, the image is larger than the target
     on both axes and its aspect matches (otherwise the normal checks report the problem).
     """
-    img = np.asarray(image) if image is not None else None
-    if img is None or img.dtype not in (np.uint8, np.uint16) or img.ndim not in (2, 3):
+    img = _image_array(image)
+    if img.dtype not in (np.uint8, np.uint16) or img.ndim not in (2, 3):
         return image
     if img.ndim == 3 and img.shape[2] not in (1, 3, 4):
         return image

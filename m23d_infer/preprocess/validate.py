@@ -110,7 +110,11 @@ def validate_cloud(
     if p.ndim != 2:
         raise InputShapeError(f"the point cloud must be a 2-D (N, 3) array, got shape {p.shape}")
     if p.shape[1] < 3:
-        raise InputShapeError(f"the point cloud needs 3 columns (x, y, z), got shape {p.shape}")
+        raise InputShapeError(f"the point cloud needs 3 columns (x, y, z), got shape {p.shape}"
+                              + ("; for a (3, N) array transpose it to (N, 3)" if p.shape[0] in (3, 4) else ""))
+    if p.shape[0] in (3, 4) and p.shape[1] >= 10:  # x y z + normals + colours is 9 columns
+        raise InputShapeError(f"the point cloud has shape {p.shape}: {p.shape[0]} points of {p.shape[1]} columns; "
+                              "pass (N, 3) rows of x, y, z (transpose a (3, N) or (4, N) array)")
     if p.shape[0] == 0:
         raise InputShapeError("the point cloud is empty")
     xyz = p[:, :3].astype(np.float64, copy=False)

@@ -46,10 +46,7 @@ def main() -> None:
     graphs = {}
     with tempfile.TemporaryDirectory() as tmp:
         for exporter in args.exporters.split(","):
-            opset = 17 if exporter == "torchscript" else 18
-            report = export_matcher(
-                matcher, cfg, limits, Path(tmp) / f"{exporter}.onnx", verify=False, opset=opset, exporter=exporter
-            )
+            report = export_matcher(matcher, cfg, limits, Path(tmp) / f"{exporter}.onnx", verify=False, exporter=exporter)
             graphs[exporter] = MatcherGraph(report.path, providers=["CPUExecutionProvider"], num_threads=args.threads)
             print(f"{exporter}: export {report.export_seconds:.1f} s, {report.file_bytes / 1e6:.1f} MB")
         ref = run_eager(matcher, inputs)  # warm-up

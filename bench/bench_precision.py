@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from m23d.bench.report import text_table, write_results
+from m23d.bench.report import check_writable, text_table, write_results
 from m23d.bench.runtime import _run_worker, make_inputs
 
 #: A precision mode pays when its graph is at least this much faster (beyond run-to-run noise) ...
@@ -110,6 +110,7 @@ def main(argv=None) -> None:
     p.add_argument("--cache", default=None, help="folder for the quantised models")
     p.add_argument("--out", default="precision_results.json")
     args = p.parse_args(argv)
+    check_writable(args.out)
     results = run(args)
     write_results(results, args.out, format_table(results))
 

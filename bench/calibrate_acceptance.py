@@ -303,6 +303,16 @@ def main(argv=None) -> int:
     ap.add_argument("--top", type=int, default=12, help="rows of the rule table to print")
     ap.add_argument("--write-model", type=Path, help="write a copy of --model with the chosen thresholds")
     args = ap.parse_args(argv)
+    if args.write_model is not None:
+        if args.model is None:
+            ap.error("--write-model needs --model")
+        from m23d.export.metadata import check_output_path
+
+        check_output_path(args.write_model, args.model)  # before the run, not after it
+    if args.records is not None:
+        from m23d_infer.dataset import check_writable
+
+        check_writable(args.records)
 
     if args.from_records:
         records = json.loads(args.from_records.read_text())
@@ -349,8 +359,6 @@ def main(argv=None) -> int:
     print(f"\nMatchingConfig(min_inliers={rule.min_inliers}, min_inlier_ratio={rule.min_inlier_ratio:g}, "
           f"min_inlier_coverage={rule.min_inlier_coverage:g})")
     if args.write_model:
-        if args.model is None:
-            ap.error("--write-model needs --model")
         print(f"written {write_model(args.model, args.write_model, rule)}")
     return 0 if feasible else 1
 

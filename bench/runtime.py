@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from m23d.bench.report import markdown_table, write_results
+from m23d.bench.report import check_writable, markdown_table, write_results
 from m23d_infer.result import POSTPROCESS_STAGES, PREPROCESS_STAGES
 
 HERE = Path(__file__).resolve().parent
@@ -285,6 +285,7 @@ def main(argv=None) -> None:
         fn = {"runtime": worker_runtime, "compare": worker_compare, "ceiling": worker_ceiling}[args.worker]
         print(json.dumps(fn(threads=args.threads[0], **kw)))
         return
+    check_writable(args.out)
     results = run_grid(args)
     write_results(results, args.out, format_table(results))
 

@@ -17,7 +17,7 @@ import itertools
 import sys
 import time
 
-from m23d.bench.report import text_table, write_results
+from m23d.bench.report import check_writable, text_table, write_results
 from m23d_infer.config import parse_matching_settings
 
 
@@ -85,6 +85,7 @@ def main(argv=None) -> None:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default="tune_matching.json")
     args = p.parse_args(argv)
+    check_writable(args.out)
     results = run(args)
     write_results(results, args.out, format_table(results))
 

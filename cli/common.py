@@ -18,7 +18,7 @@ def fail(message: str) -> "typer.Exit":
 
 
 def user_errors(fn):
-    """Turn M23DError (and a missing optional dependency) into a one-line message + exit 2."""
+    """Turn M23DError, a file-system OSError and a missing optional dependency into a one-line message + exit 2."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -30,6 +30,9 @@ def user_errors(fn):
             if exc.name in ("torch", "onnx", "skimage"):
                 raise fail(f"this command needs {exc.name}: pip install 'm23d[train]' (after `pip install torch==2.13.0`)") from None
             raise
+        except OSError as exc:  # a file system refusal (permission, a folder where a file goes, disk full)
+            where = f"{exc.filename}: " if exc.filename else ""
+            raise fail(f"{where}{exc.strerror or exc}") from None
         except KeyboardInterrupt:
             typer.echo("interrupted", err=True)
             sys.exit(130)

@@ -10,9 +10,10 @@ from typing import List, Optional
 
 import typer
 
-from m23d.cli.common import user_errors
+from m23d.cli.common import fail, user_errors
 
 
+@user_errors
 def export(
     ckpt: Path = typer.Argument(
         ..., help="Checkpoint written by training (m23d.models.save_checkpoint), or an m23d .onnx model to copy "
@@ -22,7 +23,9 @@ def export(
     verify: bool = typer.Option(
         True, "--verify/--no-verify", help="Compare ONNX Runtime with PyTorch at two image and two cloud sizes."
     ),
-    opset: int = typer.Option(17, "--opset", help="ONNX opset (17 for the TorchScript exporter, >= 18 for dynamo)."),
+    opset: Optional[int] = typer.Option(
+        None, "--opset", help="ONNX opset (default: 17 for the TorchScript exporter, 18 for dynamo).", show_default=False
+    ),
     exporter: Optional[str] = typer.Option(
         None, "--exporter", help="'torchscript' (default) or 'dynamo'.", show_default=False
     ),
@@ -39,8 +42,7 @@ def export(
     try:
         from m23d.export import copy_with_matching, export_checkpoint
     except ImportError as exc:  # torch/onnx missing
-        typer.echo(f"error: `m23d export` needs torch and onnx (pip install 'm23d[export]'): {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise fail(f"`m23d export` needs torch and onnx (pip install 'm23d[export]'): {exc}") from None
     try:
         matching = {}
         for name, values in parse_matching_settings(settings or []).items():
@@ -59,8 +61,7 @@ def export(
         )
     except M23DError as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        typer.echo(f"error: {first}", err=True)
-        raise typer.Exit(2) from None
+        raise fail(first) from None
     typer.echo(report.table())
 
 

@@ -20,6 +20,7 @@ from typing import Any, Mapping, Sequence
 
 from m23d_infer import graph_io
 from m23d_infer.config import FORMAT_VERSION, MatcherConfig
+from m23d_infer.errors import ExportError
 
 #: Prefix of every key m23d writes.
 PREFIX = "m23d_"
@@ -81,12 +82,26 @@ def read_metadata(model) -> dict[str, str]:
     return {p.key: p.value for p in model.metadata_props}
 
 
+def check_output_path(output: str | os.PathLike, source: str | os.PathLike | None = None) -> None:
+    """Refuse, before any work, an ONNX ``output`` that would replace ``source`` (the model or checkpoint
+    it is made from), that is not a .onnx file, or that cannot be written (ExportError / InputFileError)."""
+    from m23d_infer.dataset import check_writable
+
+    output = Path(output)
+    if output.suffix.lower() != ".onnx":
+        raise ExportError(f"{output}: write the model to a .onnx file")
+    if source is not None and output.resolve() == Path(source).resolve():
+        raise ExportError(f"{output} is the file it is made from; write the new model to another path")
+    check_writable(output)
+
+
 def copy_with_matching(src: str | os.PathLike, dst: str | os.PathLike, matching: Mapping[str, Any]) -> Path:
     """Copy an m23d ONNX model with ``matching`` replacing fields of its ``MatchingConfig``.
 
     Only the metadata changes (the runtime-only matching/PnP/acceptance settings; the graph and its
     weights are the same bytes). The replaced fields are added to the provenance's
-    ``matching_overrides``. Raises ModelFormatError (not an m23d model) or ConfigError (unknown field).
+    ``matching_overrides``. Raises ModelFormatError (not an m23d model), ConfigError (unknown field or bad
+    value) or ExportError / InputFileError (``dst`` is ``src``, not .onnx, or cannot be written).
     """
     import onnx
 
@@ -94,10 +109,14 @@ def copy_with_matching(src: str | os.PathLike, dst: str | os.PathLike, matching:
     from m23d_infer.graph import read_model_info
 
     info = read_model_info(src)
+    check_output_path(dst, src)
     cfg = info.config.with_matching(**matching)
     provenance = dict(info.provenance)
     provenance["matching_overrides"] = {**provenance.get("matching_overrides", {}), **matching}
     model = onnx.load(str(src))
-    set_metadata(model, build_metadata(cfg, info.neighbor_limits, provenance))
+    metadata = build_metadata(cfg, info.neighbor_limits, provenance)
+    # keys build_metadata does not make (e.g. an int8 copy's precision) travel with the model
+    metadata.update({k: v for k, v in read_metadata(model).items() if k.startswith(PREFIX) and k not in metadata})
+    set_metadata(model, metadata)
     atomic_write_bytes(dst, model.SerializeToString())
     return Path(dst)

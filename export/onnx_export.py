@@ -46,11 +46,13 @@ from m23d.models.checkpoint import load_checkpoint
 from m23d.models.example_inputs import example_inputs
 from m23d.models.matcher import Matcher
 
-from .metadata import build_metadata, set_metadata
+from .metadata import build_metadata, check_output_path, set_metadata
 
 #: Exporter used when none is named (chosen by measurement, see the module docstring).
 DEFAULT_EXPORTER = "torchscript"
 EXPORTERS = ("torchscript", "dynamo")
+#: The opset each exporter uses when none is given (dynamo needs >= 18).
+DEFAULT_OPSET = {"torchscript": 17, "dynamo": 18}
 #: Largest accepted relative error (see :func:`relative_error`) of any output.
 DEFAULT_TOLERANCE = 1e-4
 #: Stage-0 points of the cloud the graph is traced with.
@@ -314,7 +316,7 @@ def export_matcher(
     provenance: dict[str, Any] | None = None,
     *,
     verify: bool = True,
-    opset: int = 17,
+    opset: int | None = None,
     exporter: str | None = None,
     tolerance: float = DEFAULT_TOLERANCE,
     cases: Sequence[VerifyCase] | None = None,
@@ -329,7 +331,7 @@ def export_matcher(
         out_path: the .onnx file; written only once export (and verification) succeeded.
         provenance: JSON-able dict stored as metadata (an "export" entry is added).
         verify: compare ORT with PyTorch (see :func:`verify_onnx`) and refuse > ``tolerance``.
-        opset: ONNX opset (17 for the TorchScript exporter; >= 18 for dynamo).
+        opset: ONNX opset; None: the exporter's ``DEFAULT_OPSET`` (17 for TorchScript, 18 for dynamo).
         exporter: "torchscript" or "dynamo" (default :data:`DEFAULT_EXPORTER`).
         cases: verification inputs (default :func:`default_verify_cases`).
         log: called with progress lines.
@@ -342,6 +344,7 @@ def export_matcher(
     exporter = exporter or DEFAULT_EXPORTER
     if exporter not in EXPORTERS:
         raise ExportError(f"unknown exporter {exporter!r}; choose one of {EXPORTERS}")
+    opset = DEFAULT_OPSET[exporter] if opset is None else int(opset)
     if exporter == "dynamo" and opset < 18:
         raise ExportError(f"the dynamo exporter needs opset >= 18, got {opset}")
     if not 13 <= opset <= 21:
@@ -352,7 +355,7 @@ def export_matcher(
     if len(limits) != cfg.points.num_stages or min(limits) < 1:
         raise ExportError(f"neighbor_limits {limits} must be {cfg.points.num_stages} positive ints")
     out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
+    check_output_path(out_path)
     tmp = out_path.with_name(out_path.stem + ".unverified.onnx")
     matcher.eval()
 
@@ -428,7 +431,7 @@ def export_checkpoint(
     ckpt_path: str | os.PathLike,
     out_path: str | os.PathLike,
     verify: bool = True,
-    opset: int = 17,
+    opset: int | None = None,
     *,
     exporter: str | None = None,
     tolerance: float = DEFAULT_TOLERANCE,
@@ -446,6 +449,7 @@ def export_checkpoint(
     ModelFormatError/ConfigError/InputFileError, ConfigError for an unknown matching field, or
     ExportError.
     """
+    check_output_path(out_path, ckpt_path)
     ckpt = load_checkpoint(ckpt_path)
     cfg, matcher = ckpt.config, ckpt.matcher
     provenance = dict(ckpt.provenance)

@@ -20,9 +20,10 @@ from pathlib import Path
 
 from m23d_infer import graph_io
 from m23d_infer.errors import ConfigError, ExportError
+from m23d_infer.dataset import atomic_write_bytes
 from m23d_infer.graph import read_model_info
 
-from .metadata import PREFIX, read_metadata, set_metadata
+from .metadata import PREFIX, check_output_path, read_metadata, set_metadata
 
 #: Operator sets that may be quantised (names accepted by ``quantize_model(ops=...)``).
 OP_SETS = {
@@ -60,7 +61,8 @@ def quantize_model(source: str | os.PathLike, output: str | os.PathLike, ops: st
     Raises:
         ConfigError: unknown ``ops``.
         InputFileError / ModelFormatError: ``source`` is missing or not an m23d model.
-        ExportError: ``source`` is already quantised, or ONNX Runtime's quantiser failed.
+        ExportError: ``source`` is already quantised, ``output`` is ``source`` or not .onnx, or ONNX
+            Runtime's quantiser failed.
     """
     if ops not in OP_SETS:
         raise ConfigError(f"unknown op set {ops!r}; choose one of {sorted(OP_SETS)}")
@@ -69,12 +71,13 @@ def quantize_model(source: str | os.PathLike, output: str | os.PathLike, ops: st
 
     source, output = Path(source), Path(output)
     read_model_info(source)  # typed errors for a missing / corrupt / foreign file
+    check_output_path(output, source)
+    source_bytes = source.stat().st_size
     model = onnx.load(str(source))
     meta = read_metadata(model)
     if META_PRECISION in meta:
         raise ExportError(f"{source} is already quantised ({meta[META_PRECISION]}); quantise the fp32 export")
     op_types = list(OP_SETS[ops])
-    output.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=output.parent)
     os.close(fd)
     try:
@@ -96,9 +99,9 @@ def quantize_model(source: str | os.PathLike, output: str | os.PathLike, ops: st
         m23d_keys[META_PRECISION] = "int8-dynamic:" + ",".join(op_types)
         set_metadata(quantised, m23d_keys)
         onnx.save(quantised, tmp)
-        os.replace(tmp, output)
+        read_model_info(tmp)  # the runtime can load it, before it replaces anything
+        atomic_write_bytes(output, Path(tmp).read_bytes())
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    read_model_info(output)
-    return QuantizeReport(source, output, tuple(op_types), source.stat().st_size, output.stat().st_size)
+    return QuantizeReport(source, output, tuple(op_types), source_bytes, output.stat().st_size)

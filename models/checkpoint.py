@@ -144,7 +144,10 @@ def load_checkpoint(path: str | os.PathLike, *, weights_only: bool = True) -> Ch
     state = data["model"]
     if not isinstance(state, dict):
         raise ModelFormatError(f"{path}: 'model' is a {type(state).__name__}, not a state_dict")
-    matcher = build_matcher(cfg)
+    try:
+        matcher = build_matcher(cfg)
+    except (ValueError, TypeError, RuntimeError) as exc:  # a hand-edited or foreign config that passed from_dict
+        raise ConfigError(f"{path}: the config does not describe a matcher that can be built ({exc})") from None
     _load_state(matcher, state, path)
     matcher.eval()
     provenance = data.get("provenance") or {}

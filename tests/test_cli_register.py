@@ -83,3 +83,19 @@ def test_overlay_draws_no_cloud_without_a_pose_and_uses_the_distortion(tiny_scen
     assert (plain[30:] != dimmed[30:]).any()
     np.testing.assert_array_equal(draw_overlay(image, cloud, K, posed, dist=np.zeros(5)), plain)
     assert (draw_overlay(image, cloud, K, posed, dist=np.array([0.3, 0.1, 0, 0, 0])) != plain).any()
+
+
+def test_user_errors_turn_a_file_system_refusal_into_one_line(capsys):
+    import pytest
+    import typer
+
+    from m23d.cli.common import USER_ERROR_EXIT, user_errors
+
+    @user_errors
+    def write_somewhere():
+        raise PermissionError(13, "Permission denied", "/read-only/out.json")
+
+    with pytest.raises(typer.Exit) as info:
+        write_somewhere()
+    assert info.value.exit_code == USER_ERROR_EXIT
+    assert capsys.readouterr().err.strip() == "error: /read-only/out.json: Permission denied"

@@ -109,6 +109,9 @@ def test_bad_arguments(tiny_ckpt, tmp_path):
         export_matcher(m, tiny_config(), (1, 1), tmp_path / "x.onnx")
     with pytest.raises(ExportError, match="opset >= 18"):
         export_matcher(m, tiny_config(), (1, 1, 1, 1), tmp_path / "x.onnx", exporter="dynamo", opset=17)
+    # no opset: each exporter gets its own (dynamo passes the opset check and stops at the next one)
+    with pytest.raises(ExportError, match="not the given"):
+        export_matcher(m, small_config(), (1, 1, 1, 1), tmp_path / "x.onnx", exporter="dynamo")
 
 
 def test_cli_export(tiny_ckpt, tmp_path):
@@ -166,6 +169,46 @@ def test_cli_export_stores_matching_settings(tiny_ckpt, tmp_path):
     assert onnx.load(str(copy)).graph == onnx.load(str(out)).graph
     res = runner.invoke(app, ["export", str(out), "-o", str(tmp_path / "same.onnx")])
     assert res.exit_code == 2 and "--set" in res.output and not (tmp_path / "same.onnx").exists()
+
+
+def test_export_refuses_outputs_that_would_lose_a_file(tiny_ckpt, tmp_path):
+    """The checkpoint, the source model, a folder or a non-.onnx path: refused before any work, nothing lost."""
+    import typer
+    from typer.testing import CliRunner
+
+    from m23d.cli.export_cmd import export
+    from m23d.export import copy_with_matching
+    from m23d_infer.errors import InputFileError
+
+    before = tiny_ckpt.read_bytes()
+    with pytest.raises(ExportError, match=".onnx file"):
+        export_checkpoint(tiny_ckpt, tiny_ckpt, verify=False)
+    assert tiny_ckpt.read_bytes() == before
+    (tmp_path / "folder.onnx").mkdir()
+    with pytest.raises(InputFileError, match="is a folder"):
+        export_checkpoint(tiny_ckpt, tmp_path / "folder.onnx", verify=False)
+    model = export_checkpoint(tiny_ckpt, tmp_path / "m.onnx", verify=False).path
+    model_bytes = model.read_bytes()
+    with pytest.raises(ExportError, match="the file it is made from"):
+        copy_with_matching(model, model, {"fine_topk": 2})
+    assert model.read_bytes() == model_bytes
+    app = typer.Typer()
+    app.command()(export)
+    app.command("noop")(lambda: None)
+    res = CliRunner().invoke(app, ["export", str(model), "-o", str(model), "--set", "fine_topk=2"])
+    assert res.exit_code == 2 and "made from" in res.output and "Traceback" not in res.output, res.output
+    assert model.read_bytes() == model_bytes
+
+
+def test_a_checkpoint_whose_config_cannot_be_built_is_a_config_error(tmp_path):
+    from m23d.models.checkpoint import load_checkpoint
+
+    data = torch.load(save_checkpoint(tmp_path / "t.pt", build_matcher(tiny_config()), (16, 20, 24, 28)),
+                      weights_only=True)
+    data["config"]["image"]["stem_dim"] = "8"  # a hand edit: a string where an int goes
+    torch.save(data, tmp_path / "edited.pt")
+    with pytest.raises(ConfigError, match="can be built"):
+        load_checkpoint(tmp_path / "edited.pt")
 
 
 def test_copy_with_matching_refuses_other_models(tmp_path):

@@ -90,3 +90,30 @@ def test_bench_precision_reports_every_variant(tiny_model_path, tmp_path):
         assert row["timing"]["1"]["graph_s"] > 0 and row["graph_speedup"]["1"] > 0
     assert results["variants"]["fp32"]["graph_speedup"]["1"] == 1.0
     assert "int8-matmul" in format_table(results)
+
+
+def test_quantize_never_replaces_its_source_and_reports_its_size(tiny_model_path, tmp_path):
+    import shutil
+
+    src = tmp_path / "fp32.onnx"
+    shutil.copy(tiny_model_path, src)
+    before = src.read_bytes()
+    for out in (src, tmp_path / "q.int8"):
+        with pytest.raises(ExportError, match="made from|.onnx file"):
+            quantize_model(src, out)
+    assert src.read_bytes() == before and not (tmp_path / "q.int8").exists()
+    report = quantize_model(src, tmp_path / "q.onnx")
+    assert report.source_bytes == len(before) and report.output_bytes == (tmp_path / "q.onnx").stat().st_size
+
+
+def test_a_copy_of_a_quantised_model_still_says_it_is_int8(tiny_model_path, tmp_path):
+    from m23d.export import copy_with_matching
+
+    q = quantize_model(tiny_model_path, tmp_path / "q.onnx").output
+    copy = copy_with_matching(q, tmp_path / "q-tuned.onnx", {"fine_topk": 2})
+    info = read_model_info(copy)
+    assert info.metadata[META_PRECISION] == read_model_info(q).metadata[META_PRECISION]
+    assert info.config.matching.fine_topk == 2
+    with pytest.raises(ExportError, match="already quantised"):
+        quantize_model(copy, tmp_path / "qq.onnx")
+

@@ -7,13 +7,8 @@ from typing import Optional
 import typer
 
 from m23d.cli.common import fail, user_errors
-from m23d_infer.config import MatcherConfig
-
 data_app = typer.Typer(add_completion=False, no_args_is_help=True,
                        help="Synthetic data, pair preparation (7-Scenes layout -> 2D3D-MATR metadata), the synth-v1 benchmark.")
-
-_VOXEL = MatcherConfig().points.voxel_size
-
 
 def _parse_size(text: str) -> tuple[int, int]:
     try:
@@ -30,10 +25,13 @@ def _parse_size(text: str) -> tuple[int, int]:
 def synth(
     out: Path = typer.Argument(..., help="Output folder (7-Scenes raw layout)."),
     scenes: int = typer.Option(1, "--scenes", help="Number of scenes."),
-    frames: int = typer.Option(500, "--frames", help="Frames per sequence (30 fps-like spacing)."),
-    sequences: int = typer.Option(2, "--sequences", help="Sequences per scene; the last one goes to TestSplit.txt."),
+    frames: Optional[int] = typer.Option(None, "--frames", help="Frames per sequence (30 fps-like spacing; "
+                                         "default: SynthConfig.frames_per_sequence).", show_default=False),
+    sequences: Optional[int] = typer.Option(None, "--sequences", help="Sequences per scene; the last one goes to "
+                                            "TestSplit.txt (default: SynthConfig.sequences).", show_default=False),
     seed: int = typer.Option(0, "--seed", help="Run seed (same seed, same data)."),
-    size: str = typer.Option("480x640", "--size", help="Image size HEIGHTxWIDTH."),
+    size: Optional[str] = typer.Option(None, "--size", help="Image size HEIGHTxWIDTH, e.g. 480x640 (default: "
+                                       "SynthConfig's).", show_default=False),
     no_shadows: bool = typer.Option(False, "--no-shadows", help="Skip the shadow rays (faster)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace scene folders that already exist."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
@@ -41,11 +39,16 @@ def synth(
     """Render synthetic indoor RGB-D sequences into OUT in the 7-Scenes raw layout."""
     from m23d.data.synth import SynthConfig, synthesize
 
-    h, w = _parse_size(size)
-    cfg = SynthConfig(height=h, width=w, frames_per_sequence=frames, sequences=sequences,
-                      test_sequences=1 if sequences > 1 else 0, shadows=not no_shadows)
+    given = {"frames_per_sequence": frames, "sequences": sequences}
+    kw = {k: v for k, v in given.items() if v is not None}
+    if size is not None:
+        kw["height"], kw["width"] = _parse_size(size)
+    if sequences is not None and sequences < 2:
+        kw["test_sequences"] = 0  # a single sequence is a training one
+    cfg = SynthConfig(shadows=not no_shadows, **kw)
     info = synthesize(out, scenes, seed, cfg, progress=not quiet, overwrite=overwrite)
-    typer.echo(f"wrote {len(info['scenes'])} scenes x {sequences} sequences x {frames} frames ({h}x{w}) to {out}")
+    typer.echo(f"wrote {len(info['scenes'])} scenes x {cfg.sequences} sequences x {cfg.frames_per_sequence} frames "
+               f"({cfg.height}x{cfg.width}) to {out}")
 
 
 @data_app.command("prepare")
@@ -53,15 +56,20 @@ def synth(
 def prepare_cmd(
     raw: Path = typer.Argument(..., help="A 7-Scenes-layout folder (real 7-Scenes or `m23d data synth` output)."),
     out: Path = typer.Argument(..., help="Output data root (metadata/*.pkl, fragments, paired images)."),
-    frames_per_fragment: int = typer.Option(25, "--frames-per-fragment", help="Depth frames fused per fragment."),
-    min_overlap: float = typer.Option(0.3, "--min-overlap", help="Keep pairs with at least this overlap (7-Scenes: 0.5)."),
-    voxel: float = typer.Option(_VOXEL, "--voxel", help="Fragment voxel size (m)."),
+    frames_per_fragment: Optional[int] = typer.Option(
+        None, "--frames-per-fragment", help="Depth frames fused per fragment (default: PrepareConfig's).", show_default=False),
+    min_overlap: Optional[float] = typer.Option(
+        None, "--min-overlap", help="Keep pairs with at least this overlap (default: PrepareConfig's; 7-Scenes: 0.5).",
+        show_default=False),
+    voxel: Optional[float] = typer.Option(
+        None, "--voxel", help="Fragment voxel size (m; default: the matcher's stage-0 voxel).", show_default=False),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Fuse fragments, pick image-fragment pairs by overlap, write 2D3D-MATR metadata per split."""
     from m23d.data.prepare import PrepareConfig, prepare
 
-    cfg = PrepareConfig(frames_per_fragment=frames_per_fragment, min_overlap=min_overlap, voxel_size=voxel)
+    given = {"frames_per_fragment": frames_per_fragment, "min_overlap": min_overlap, "voxel_size": voxel}
+    cfg = PrepareConfig(**{k: v for k, v in given.items() if v is not None})
     report = prepare(raw, out, cfg, progress=not quiet)
     typer.echo(report.summary())
     typer.echo(f"metadata in {out / 'metadata'}; report in {out / 'metadata' / 'prepare-report.json'}")

@@ -151,3 +151,23 @@ def test_atlas_lookup_scale_and_mips():
     assert np.allclose(c[:, 0], [1.0, 0.0, 1.0])  # texture repeats every 2 m
     far = atlas.lookup(np.zeros(1, np.int64), np.array([[0.5, 1.5]]), np.array([10.0]))
     assert np.allclose(far[0, 0], 0.25, atol=1e-6)  # coarsest mip = average
+
+
+def test_cli_synth_takes_its_defaults_from_synth_config(tmp_path):
+    """`m23d data synth` restates no default: what it is not told comes from SynthConfig."""
+    from typer.testing import CliRunner
+
+    from m23d.cli.data_cmds import data_app
+
+    res = CliRunner().invoke(data_app, ["synth", str(tmp_path / "a"), "--frames", "2", "--size", "48x64",
+                                        "--no-shadows", "--quiet"])
+    assert res.exit_code == 0, res.output
+    written = json.loads((tmp_path / "a" / "synth-info.json").read_text())["config"]
+    default = SynthConfig()
+    assert (written["height"], written["width"], written["frames_per_sequence"]) == (48, 64, 2)
+    assert (written["sequences"], written["test_sequences"]) == (default.sequences, default.test_sequences)
+    res = CliRunner().invoke(data_app, ["synth", str(tmp_path / "b"), "--frames", "2", "--sequences", "1",
+                                        "--size", "48x64", "--no-shadows", "--quiet"])
+    assert res.exit_code == 0, res.output
+    written = json.loads((tmp_path / "b" / "synth-info.json").read_text())["config"]
+    assert (written["sequences"], written["test_sequences"]) == (1, 0)

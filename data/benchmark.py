@@ -76,10 +76,10 @@ class BenchmarkRecipe:
 SYNTH_V1 = BenchmarkRecipe()
 #: synth-v1 with 3x the training scenes: the same seeds, so its first 40 train scenes and its whole
 #: val and test splits are synth-v1's (``build_benchmark(..., reuse=<a synth-v1 build>)`` copies them).
-#: The lite runs overfit synth-v1's 40 training scenes (README "Default model"); this is the remedy.
+#: The lite runs overfit synth-v1's 40 training scenes (docs/training/HISTORY.md §3); this is the remedy.
 SYNTH_V1W = BenchmarkRecipe(name="synth-v1w", scenes=(120, 5, 10))
 #: synth-v1 with 6x the training scenes (twice synth-v1w's), the same val and test: the lite model still
-#: did clearly worse on new scenes than on synth-v1w's 120 (README "Default model", generalisation).
+#: did clearly worse on new scenes than on synth-v1w's 120 (docs/training/HISTORY.md §2, generalisation).
 SYNTH_V1X = BenchmarkRecipe(name="synth-v1x", scenes=(240, 5, 10))
 RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X)}
 

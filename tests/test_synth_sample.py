@@ -22,7 +22,7 @@ def test_sample_files_small_and_readable():
     cfg = small_config()
     assert img.shape[:2] == (cfg.image_height, cfg.image_width)
     pts = read_cloud(SAMPLE / "cloud.ply")
-    assert pts.dtype == np.float32 and len(pts) > 1000
+    assert pts.dtype == np.float64 and len(pts) > 1000
     assert (SAMPLE / "cloud.ply").read_bytes().startswith(b"ply\nformat binary_little_endian")
     T = read_pose(SAMPLE / "gt_pose.txt")
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)

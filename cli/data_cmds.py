@@ -7,8 +7,10 @@ from typing import Optional
 import typer
 
 from m23d.cli.common import fail, user_errors
+
 data_app = typer.Typer(add_completion=False, no_args_is_help=True,
                        help="Synthetic data, pair preparation (7-Scenes layout -> 2D3D-MATR metadata), the synth-v1 benchmark.")
+
 
 def _parse_size(text: str) -> tuple[int, int]:
     try:

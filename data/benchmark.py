@@ -5,6 +5,7 @@ One command rebuilds it from nothing but the repository::
     m23d data synth-v1 data/synth-v1          # or: python -m m23d.data.benchmark data/synth-v1
     m23d data synth-v1 data/synth-v1w --recipe synth-v1w --reuse data/synth-v1   # 120 train scenes
     m23d data synth-v1 data/synth-v1x --recipe synth-v1x --reuse data/synth-v1w  # 240 train scenes
+    m23d data synth-v1 data/synth-v1y --recipe synth-v1y --reuse data/synth-v1x  # 360 train scenes
 
 Recipe: scenes split train / val / test *by scene* (40 / 5 / 10), one hand-held
 sequence of 300 frames per scene rendered at the ``small`` matcher config's image
@@ -81,7 +82,10 @@ SYNTH_V1W = BenchmarkRecipe(name="synth-v1w", scenes=(120, 5, 10))
 #: synth-v1 with 6x the training scenes (twice synth-v1w's), the same val and test: the lite model still
 #: did clearly worse on new scenes than on synth-v1w's 120 (docs/training/HISTORY.md §2, generalisation).
 SYNTH_V1X = BenchmarkRecipe(name="synth-v1x", scenes=(240, 5, 10))
-RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X)}
+#: synth-v1 with 9x the training scenes (synth-v1x's 240 and 120 more), the same val and test: on synth-v1x
+#: the gap between train and val pairs widened again (docs/training/HISTORY.md §1, generalisation).
+SYNTH_V1Y = BenchmarkRecipe(name="synth-v1y", scenes=(360, 5, 10))
+RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y)}
 
 
 def _reusable_scenes(reuse: Path, recipe: BenchmarkRecipe, scenes: list[tuple[str, str, int]]) -> set[str]:
@@ -210,7 +214,7 @@ def _merge_reused(reuse: Path, out: Path, scenes: list[tuple[str, str, int]], re
 if __name__ == "__main__":  # python -m m23d.data.benchmark OUT
     import argparse
 
-    ap = argparse.ArgumentParser(description="Build the synth-v1 benchmark (or synth-v1w / synth-v1x, its 3x / 6x wider train split).")
+    ap = argparse.ArgumentParser(description="Build the synth-v1 benchmark (or synth-v1w / synth-v1x / synth-v1y, its 3x / 6x / 9x wider train split).")
     ap.add_argument("out")
     ap.add_argument("--recipe", choices=sorted(RECIPES), default=SYNTH_V1.name)
     ap.add_argument("--reuse", default=None, help="a complete build whose matching scenes are linked, not rendered")

@@ -82,8 +82,8 @@ def prepare_cmd(
 def synth_v1(
     out: Path = typer.Argument(..., help="Output folder of the benchmark."),
     recipe: str = typer.Option("synth-v1", "--recipe",
-                               help="synth-v1 (40/5/10 scenes) | synth-v1w (120/5/10: the same val/test, 3x the train scenes) "
-                                    "| synth-v1x (240/5/10) | synth-v1y (360/5/10)."),
+                               help="Train/val/test scenes (the wider recipes keep synth-v1's val/test): synth-v1 (40/5/10) "
+                                    "| synth-v1w (120/5/10) | synth-v1x (240/5/10) | synth-v1y (360/5/10)."),
     reuse: Optional[Path] = typer.Option(None, "--reuse",
                                          help="A complete build (e.g. synth-v1) whose scenes this recipe shares: linked, not rendered."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Keep the raw rendered frames (OUT/raw)."),
@@ -92,8 +92,7 @@ def synth_v1(
     overwrite: bool = typer.Option(False, "--overwrite", help="Rebuild into a folder that holds a build."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
-    """Rebuild the fixed-seed synth-v1 benchmark (40/5/10 scenes, 240x320; --recipe synth-v1w / synth-v1x / synth-v1y:
-    120 / 240 / 360 train scenes) into OUT."""
+    """Rebuild the fixed-seed synth-v1 benchmark (240x320), or with --recipe one with a wider train split, into OUT."""
     from m23d.data.benchmark import RECIPES, build_benchmark
     from m23d_infer.errors import ConfigError
 

@@ -88,6 +88,11 @@ SYNTH_V1Y = BenchmarkRecipe(name="synth-v1y", scenes=(360, 5, 10))
 RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y)}
 
 
+def describe_recipes() -> str:
+    """Every recipe with its train/val/test scene counts: ``"synth-v1 (40/5/10) | synth-v1w (120/5/10) | ..."``."""
+    return " | ".join(f"{r.name} ({'/'.join(map(str, r.scenes))})" for r in RECIPES.values())
+
+
 def _reusable_scenes(reuse: Path, recipe: BenchmarkRecipe, scenes: list[tuple[str, str, int]]) -> set[str]:
     """Names of the ``scenes`` that the build in ``reuse`` holds with the same seed and split.
 
@@ -214,9 +219,10 @@ def _merge_reused(reuse: Path, out: Path, scenes: list[tuple[str, str, int]], re
 if __name__ == "__main__":  # python -m m23d.data.benchmark OUT
     import argparse
 
-    ap = argparse.ArgumentParser(description="Build the synth-v1 benchmark (or synth-v1w / synth-v1x / synth-v1y, its 3x / 6x / 9x wider train split).")
+    ap = argparse.ArgumentParser(description="Build the synth-v1 benchmark, or a recipe with a wider train split.")
     ap.add_argument("out")
-    ap.add_argument("--recipe", choices=sorted(RECIPES), default=SYNTH_V1.name)
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default=SYNTH_V1.name,
+                    help=f"train/val/test scenes: {describe_recipes()}")
     ap.add_argument("--reuse", default=None, help="a complete build whose matching scenes are linked, not rendered")
     ap.add_argument("--keep-raw", action="store_true")
     ap.add_argument("--max-scenes-per-split", type=int, default=None)

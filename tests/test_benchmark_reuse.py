@@ -7,7 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from m23d.data.benchmark import RECIPES, SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, BenchmarkRecipe, build_benchmark
+from m23d.data.benchmark import (
+    RECIPES, SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, BenchmarkRecipe, build_benchmark,
+    describe_recipes,
+)
 from m23d_infer.dataset import read_metadata
 from m23d_infer.errors import DataError
 
@@ -38,6 +41,15 @@ def test_wider_recipes_share_synth_v1s_scenes(wide, factor):
 
 def test_each_wider_recipe_extends_the_previous():  # so each build can reuse the one before
     assert set(SYNTH_V1W.scene_list()) <= set(SYNTH_V1X.scene_list()) <= set(SYNTH_V1Y.scene_list())
+
+
+def test_cli_recipe_help_lists_every_recipe():  # typed out in the CLI: importing the recipes costs 0.8 s per start
+    import inspect
+
+    from m23d.cli.data_cmds import synth_v1
+
+    help_text = inspect.signature(synth_v1).parameters["recipe"].default.help
+    assert describe_recipes() in help_text
 
 
 def test_reuse_build_equals_a_fresh_build(tmp_path):

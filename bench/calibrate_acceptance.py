@@ -22,7 +22,11 @@ What it does:
 3. Picks the rule that keeps false success on mismatched pairs <= ``--max-false-success``
    (2 %) and loses <= ``--max-rr-loss`` (2 points) of RR, with the fewest wrong real poses
    accepted (then the highest RR, then the fewest mismatched successes, then the loosest
-   thresholds); prints the table, and measures the chosen rule on *test*.
+   thresholds). When no rule meets both, the false-success bound still holds (a false success
+   misleads a user; a lost registration is only reported as failed): the rule with the highest RR
+   among those within it (then the fewest wrong poses accepted), its RR loss reported; only when
+   no rule keeps false success within the bound, the one with the lowest. Prints the table, and
+   measures the chosen rule on *test*.
 4. ``--write-model OUT`` writes a copy of the model whose metadata config carries the chosen
    thresholds (``MatchingConfig.min_inliers``, ``min_inlier_ratio``, ``min_inlier_coverage``), so
    ``Registrar(OUT)`` applies the rule; or set them in the config presets and re-export.
@@ -209,11 +213,11 @@ def evaluate_rule(records: Sequence[dict] | Features, rule: Rule | None) -> dict
 
 
 def candidate_rules(records: Sequence[dict], coverage_grid: int = 4) -> list[Rule]:
-    """The grid: inlier counts (fixed grid + observed mismatched values + 1), ratios, coverages k/grid^2."""
+    """The grid: inlier counts (fixed grid + observed mismatched values + 1), ratios, every coverage k/grid^2."""
     observed = {int(r["num_inliers"]) + 1 for r in records if r["kind"] == "mismatched" and r["pose_found"]}
     inliers = sorted(set(INLIER_GRID) | {v for v in observed if v <= max(INLIER_GRID)})
     cells = coverage_grid * coverage_grid
-    coverages = sorted({k / cells for k in range(0, cells // 2 + 1)})
+    coverages = sorted({k / cells for k in range(0, cells + 1)})
     return [Rule(i, r, c) for i in inliers for r in RATIO_GRID for c in coverages]
 
 
@@ -226,8 +230,9 @@ def choose_rule(records: Sequence[dict], max_false_success: float = DEFAULT_MAX_
                 coverage_grid: int = 4) -> tuple[dict, list[dict], bool]:
     """Pick the rule (see the module docstring). Returns (chosen row, all rows ranked, feasible?).
 
-    Without a feasible rule, the chosen row is the one with the lowest mismatched false-success rate
-    among those within the RR budget (or, if none is, the lowest RR loss), and feasible is False.
+    Without a feasible rule, the chosen row is the one with the highest RR among those within the
+    false-success bound (then the fewest wrong poses accepted), or, if none is, the one with the lowest
+    mismatched false-success rate; feasible is False.
     """
     feats = Features(records)
     rows = [evaluate_rule(feats, r) for r in (rules if rules is not None else candidate_rules(records, coverage_grid))]
@@ -248,10 +253,11 @@ def choose_rule(records: Sequence[dict], max_false_success: float = DEFAULT_MAX_
         ok = {id(r) for r in feasible}
         ranked = sorted(feasible, key=key) + sorted([r for r in rows if id(r) not in ok], key=key)
         return ranked[0], ranked, True
-    within = [r for r in rows if r["rr_loss"] <= max_rr_loss + tol]
-    pool = within or rows
-    best = min(pool, key=(lambda r: (fs(r), r["rr_loss"], _strictness(Rule(**r["rule"])))) if within
-               else (lambda r: (r["rr_loss"], fs(r))))
+    safe = [r for r in rows if fs(r) <= max_false_success + tol]
+    if safe:
+        best = min(safe, key=lambda r: (-r["rr"], r["false_success_wrong_poses"], fs(r), _strictness(Rule(**r["rule"]))))
+    else:
+        best = min(rows, key=lambda r: (fs(r), r["rr_loss"], _strictness(Rule(**r["rule"]))))
     return best, sorted(rows, key=key), False
 
 
@@ -345,13 +351,17 @@ def main(argv=None) -> int:
         grid = read_model_info(args.model).config.matching.coverage_grid
     chosen, ranked, feasible = choose_rule(val, args.max_false_success, args.max_rr_loss, coverage_grid=grid)
     current = _current_rule(args.model)
-    shown = [evaluate_rule(val, None)] + ([evaluate_rule(val, current)] if current else []) + ranked[: args.top]
+    shown = ([evaluate_rule(val, None)] + ([evaluate_rule(val, current)] if current else []) + [chosen]
+             + [r for r in ranked[: args.top] if r is not chosen])
     print(format_table(shown, f"val ({len(val)} records): no rule, {'current rule, ' if current else ''}"
-                              f"then the best {args.top} candidates"))
+                              f"chosen, then the best {args.top} candidates"))
     rule = Rule(**chosen["rule"])
-    verdict = "meets" if feasible else "NO RULE MEETS"
-    print(f"\nchosen: {rule.label()}  ({verdict} FS mismatched <= {100 * args.max_false_success:g} % and "
-          f"RR loss <= {100 * args.max_rr_loss:g} points on val)")
+    bounds = f"FS mismatched <= {100 * args.max_false_success:g} % and RR loss <= {100 * args.max_rr_loss:g} points on val"
+    if feasible:
+        print(f"\nchosen: {rule.label()}  (meets {bounds})")
+    else:
+        print(f"\nchosen: {rule.label()}  (NO RULE MEETS {bounds}; this one has FS mismatched "
+              f"{100 * chosen['false_success_mismatched']:.1f} % and loses {100 * chosen['rr_loss']:.1f} points of RR)")
     if test:
         rows = [evaluate_rule(test, None)] + ([evaluate_rule(test, current)] if current else [])
         rows.append(evaluate_rule(test, rule))

@@ -84,7 +84,23 @@ def test_choose_rule_reports_infeasible():
     records = [rec(scene="ab"[i % 2], inl=50, n=100, cov=0.5) for i in range(50)]
     records += [rec("mismatched", "ab"[i % 2], inl=50, n=100, cov=0.5) for i in range(50)]
     chosen, _, feasible = cal.choose_rule(records)
-    assert not feasible and chosen["rr_loss"] <= 0.02
+    assert not feasible and chosen["false_success_mismatched"] <= 0.02  # the bound holds: nothing is accepted
+    assert chosen["rr"] == 0
+
+
+def test_choose_rule_keeps_false_success_bound_when_rr_budget_cannot_be_met():
+    # right poses: half look like mismatched pairs (coverage 0.25), half stand out (coverage 0.75)
+    records = [rec(scene="ab"[i % 2], inl=50, n=100, cov=0.25 if i % 4 < 2 else 0.75) for i in range(40)]
+    records += [rec("mismatched", "ab"[i % 2], inl=50, n=100, cov=0.25) for i in range(40)]
+    chosen, _, feasible = cal.choose_rule(records)
+    assert not feasible  # keeping FS <= 2 % loses half the RR
+    assert chosen["false_success_mismatched"] == 0 and chosen["rr"] == pytest.approx(0.5)
+    assert 0.25 < chosen["rule"]["min_inlier_coverage"] <= 0.75
+
+
+def test_candidate_rules_span_every_coverage():
+    coverages = {r.min_inlier_coverage for r in cal.candidate_rules(synthetic_records(), coverage_grid=4)}
+    assert coverages == {k / 16 for k in range(17)}
 
 
 def test_mismatch_partners():

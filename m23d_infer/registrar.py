@@ -36,6 +36,9 @@ MIN_MAX_POINTS = 16
 #: Clouds with coordinates farther than this (m) from the origin are re-centred (in float64) before the
 #: float32 network inputs, and the pose is moved back: geo-referenced clouds keep millimetre precision.
 RECENTRE_ABOVE = 1000.0
+#: ``Registration.confidence`` = inliers / (inliers + this): 0.5 at 30 inliers, 0.77 at 100. A fixed scale,
+#: apart from the acceptance rule, whose ``min_inliers`` a calibration may set to anything down to 0.
+CONFIDENCE_HALF_INLIERS = 30
 
 
 def inlier_coverage(pixels: np.ndarray, inliers: np.ndarray, image_hw: tuple[int, int], grid: int) -> float:
@@ -325,9 +328,10 @@ class Registrar:
             )
         return True, ""
 
-    def _confidence(self, inliers: np.ndarray) -> float:
+    @staticmethod
+    def _confidence(inliers: np.ndarray) -> float:
         n = float(np.count_nonzero(inliers))
-        return n / (n + float(self.config.matching.min_inliers))
+        return n / (n + CONFIDENCE_HALF_INLIERS)
 
 
 def _is_int(x) -> bool:

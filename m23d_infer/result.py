@@ -29,8 +29,8 @@ class Registration:
         pose_found: RANSAC produced a pose (it may still have been rejected: ``success`` False);
             when False, ``T_cam_from_cloud`` is the identity placeholder, not an estimate.
         reason: why registration failed ("" on success).
-        confidence: in [0, 1], from the inlier support (higher = more trustworthy); 0 when
-            ``success`` is False.
+        confidence: in [0, 1), inliers / (inliers + ``registrar.CONFIDENCE_HALF_INLIERS`` (30)); 0 when
+            ``success`` is False. A score of support, not a probability of being right.
         inlier_coverage: in [0, 1], the fraction of the cells of a ``coverage_grid`` x ``coverage_grid``
             grid over the image that hold at least one inlier (MatchingConfig).
         timings: seconds per stage (``PREPROCESS_STAGES``, ``graph``, ``POSTPROCESS_STAGES``), their

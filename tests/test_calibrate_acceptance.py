@@ -150,6 +150,16 @@ def test_write_model_and_registrar_applies_rule(tmp_path, tiny_model_path):
     assert reg._accept(True, "", np.ones(3, bool), 0.0) == (True, "")  # the rule is off while collecting
 
 
+def test_confidence_does_not_depend_on_the_calibrated_inlier_floor(tmp_path, tiny_model_path):
+    from m23d_infer import Registrar
+    from m23d_infer.registrar import CONFIDENCE_HALF_INLIERS
+
+    inliers = np.r_[np.ones(CONFIDENCE_HALF_INLIERS, bool), np.zeros(5, bool)]
+    for floor in (0, 33):
+        reg = Registrar(cal.write_model(tiny_model_path, tmp_path / f"floor{floor}.onnx", cal.Rule(floor, 0.0, 0.0)))
+        assert reg._confidence(inliers) == pytest.approx(0.5)
+
+
 def test_registrar_accept_coverage(tiny_model_path, tmp_path):
     from m23d_infer import Registrar
     from m23d_infer.registrar import inlier_coverage

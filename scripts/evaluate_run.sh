@@ -11,7 +11,7 @@
 #   6. the generalisation check on DATA and on each EXTRA_DATA                    -> RECORDS/generalisation-S[-NAME].{json,txt}
 # Usage: bash scripts/evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]   (DATA: a metadata folder)
 # Environment: MODELS (default: eval-S beside the checkpoint), CAL_EVERY (3), EVAL_EVERY (1), GEN_PAIRS (60).
-# About 35 min on the 2-core CPU for `lite` (calibration 10, the evaluations 8, generalisation 5 per dataset).
+# About 15 min on the 2-core CPU for `lite` (2026-12-14: calibration ~7, the two evaluations ~6, the rest ~2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ckpt=${1:?usage: evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]}

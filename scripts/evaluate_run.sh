@@ -14,9 +14,8 @@
 # About 15 min on the 2-core CPU for `lite` (2026-12-14: calibration ~7, the two evaluations ~6, the rest ~2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ckpt=${1:?usage: evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]}
-records=${2:?usage: evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]}
-data=${3:?usage: evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]}
+[ "$#" -ge 3 ] || { echo "usage: evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]" >&2; exit 2; }
+ckpt=$1 records=$2 data=$3
 shift 3
 for split in val test train; do
   [ -f "$data/$split.pkl" ] || { echo "error: $data/$split.pkl not found (DATA is a metadata folder)" >&2; exit 2; }
@@ -38,13 +37,14 @@ echo "evaluating $ckpt at $S steps into $records (models in $models)"
 
 m23d export "$ckpt" -o "$models/m23d-$S-exported.onnx"
 echo "calibrating the acceptance rule (every $cal_every pairs) ..."
+calibration="$records/calibrate_acceptance-$S-every$cal_every.txt"
 status=0
 python bench/calibrate_acceptance.py --model "$models/m23d-$S-exported.onnx" --val "$data/val.pkl" --test "$data/test.pkl" \
   --every "$cal_every" --threads 2 --records "$models/calibration-records.json" --write-model "$models/m23d-$S.onnx" \
-  > "$records/calibrate_acceptance-$S-every$cal_every.txt" 2>&1 || status=$?
+  > "$calibration" 2>&1 || status=$?
 # exit 1: no rule met both bounds (the chosen one is written all the same); anything else is an error
-[ "$status" -le 1 ] || { cat "$records/calibrate_acceptance-$S-every$cal_every.txt" >&2; exit "$status"; }
-grep -A 1 "^chosen:" "$records/calibrate_acceptance-$S-every$cal_every.txt"
+[ "$status" -le 1 ] || { cat "$calibration" >&2; exit "$status"; }
+grep -A 1 "^chosen:" "$calibration"
 m23d export "$models/m23d-$S.onnx" -o "$models/m23d-$S-pnponly.onnx" --set refine_radius_px=0
 
 echo "evaluating on test (refined and PnP-only) ..."
@@ -58,13 +58,13 @@ wait "$refined" || { cat "$models/eval-refine.txt" >&2; exit 1; }
 wait "$pnponly" || { cat "$models/eval-pnponly.txt" >&2; exit 1; }
 
 echo "the bundled sample ..."
-start=$(date +%s.%N)
+start=$(date +%s%N)
 status=0
 m23d register "$sample/image.png" "$sample/cloud.ply" --intrinsics "$sample/K.txt" --model "$models/m23d-$S.onnx" \
   --overlay "$models/overlay-$S.png" > "$models/sample-register.json" || status=$?
 [ "$status" -le 1 ] || exit "$status"   # exit 1: no pose, or the pose was rejected
-wall=$(python -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]):.2f}')" "$start" "$(date +%s.%N)")
-python - "$models/sample-register.json" "$sample" "$wall" > "$records/sample-$S.json" <<'PY'
+end=$(date +%s%N)
+python - "$models/sample-register.json" "$sample" "$start" "$end" > "$records/sample-$S.json" <<'PY'
 import json, sys
 import numpy as np
 from m23d_infer.io.readers import read_cloud, read_pose
@@ -75,7 +75,7 @@ error = None  # no pose found: its identity placeholder is no estimate
 if result.get("pose_found"):
     error = rmse(read_cloud(f"{folder}/cloud.ply"), np.asarray(result["T_cam_from_cloud"]), read_pose(f"{folder}/gt_pose.txt"))
 keep = ("success", "reason", "pose_found", "num_correspondences", "num_inliers", "inlier_coverage")
-print(json.dumps({**{k: result.get(k) for k in keep}, "rmse_m": error, "wall_s": float(sys.argv[3]),
+print(json.dumps({**{k: result.get(k) for k in keep}, "rmse_m": error, "wall_s": round((int(sys.argv[4]) - int(sys.argv[3])) / 1e9, 2),
                   "T_cam_from_cloud": result["T_cam_from_cloud"]}, indent=1))
 PY
 head -9 "$records/sample-$S.json"

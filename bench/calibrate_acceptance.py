@@ -221,7 +221,9 @@ def candidate_rules(records: Sequence[dict], coverage_grid: int = 4) -> list[Rul
     return [Rule(i, r, c) for i in inliers for r in RATIO_GRID for c in coverages]
 
 
-def _strictness(rule: Rule) -> tuple:
+def _strictness(row: dict) -> tuple:
+    """A row's rule as (min_inliers, min_inlier_ratio, min_inlier_coverage): ties go to the loosest rule."""
+    rule = Rule(**row["rule"])
     return (rule.min_inliers, rule.min_inlier_ratio, rule.min_inlier_coverage)
 
 
@@ -247,7 +249,7 @@ def choose_rule(records: Sequence[dict], max_false_success: float = DEFAULT_MAX_
     feasible = [r for r in rows if fs(r) <= max_false_success + tol and r["rr_loss"] <= max_rr_loss + tol]
 
     def key(row):
-        return (row["false_success_wrong_poses"], -row["rr"], fs(row), _strictness(Rule(**row["rule"])))
+        return (row["false_success_wrong_poses"], -row["rr"], fs(row), _strictness(row))
 
     if feasible:
         ok = {id(r) for r in feasible}
@@ -255,9 +257,9 @@ def choose_rule(records: Sequence[dict], max_false_success: float = DEFAULT_MAX_
         return ranked[0], ranked, True
     safe = [r for r in rows if fs(r) <= max_false_success + tol]
     if safe:
-        best = min(safe, key=lambda r: (-r["rr"], r["false_success_wrong_poses"], fs(r), _strictness(Rule(**r["rule"]))))
+        best = min(safe, key=lambda r: (-r["rr"], r["false_success_wrong_poses"], fs(r), _strictness(r)))
     else:
-        best = min(rows, key=lambda r: (fs(r), r["rr_loss"], _strictness(Rule(**r["rule"]))))
+        best = min(rows, key=lambda r: (fs(r), r["rr_loss"], _strictness(r)))
     return best, sorted(rows, key=key), False
 
 

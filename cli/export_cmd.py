@@ -40,7 +40,9 @@ def export(
     from m23d_infer.errors import ConfigError, M23DError
 
     try:
-        from m23d.export import copy_with_matching, export_checkpoint
+        from m23d.export import copy_with_matching
+        if ckpt.suffix != ".onnx":
+            from m23d.export import export_checkpoint
     except ImportError as exc:  # torch/onnx missing
         raise fail(f"`m23d export` needs torch and onnx (pip install 'm23d[export]'): {exc}") from None
     try:

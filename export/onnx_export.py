@@ -442,7 +442,7 @@ def export_checkpoint(
     """Export a checkpoint (``m23d.models.save_checkpoint``) to ONNX; see :func:`export_matcher`.
 
     The checkpoint's config, neighbour limits and provenance go into the metadata
-    (plus the checkpoint's file name). ``matching`` replaces fields of the config's
+    (plus the checkpoint's path as given). ``matching`` replaces fields of the config's
     ``MatchingConfig`` (runtime-only settings such as ``fine_topk``, e.g. from
     ``bench/tune_matching.py``; the weights do not depend on them); the replaced fields are
     recorded in the provenance as ``matching_overrides``. Raises the checkpoint loader's
@@ -453,7 +453,7 @@ def export_checkpoint(
     ckpt = load_checkpoint(ckpt_path)
     cfg, matcher = ckpt.config, ckpt.matcher
     provenance = dict(ckpt.provenance)
-    provenance.setdefault("checkpoint", Path(ckpt_path).name)
+    provenance.setdefault("checkpoint", os.fspath(ckpt_path))  # the path as given, e.g. runs/<run>/last.pt
     if "validation" not in provenance:
         last_val = _last_validation(Path(ckpt_path), provenance.get("steps"))
         if last_val is not None:

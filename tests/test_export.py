@@ -152,6 +152,7 @@ def test_cli_export_stores_matching_settings(tiny_ckpt, tmp_path):
     assert (info.config.matching.fine_topk, info.config.matching.pnp_reprojection_px) == (2, 6.5)
     assert info.config.matching.coarse_topk == base.coarse_topk  # the others are the checkpoint's
     assert info.provenance["matching_overrides"] == {"fine_topk": 2, "pnp_reprojection_px": 6.5}
+    assert info.provenance["checkpoint"] == str(tiny_ckpt)  # the path, not a bare "last.pt"
     for bad, message in ((["--set", "fine_top=2"], "FIELD=VALUE"), (["--set", "fine_topk=1,2"], "one value"),
                          (["--set", "fine_topk=x"], "int values")):
         res = runner.invoke(app, ["export", str(tiny_ckpt), "-o", str(tmp_path / "bad.onnx"), "--no-verify", *bad])

@@ -83,7 +83,8 @@ def synth_v1(
     out: Path = typer.Argument(..., help="Output folder of the benchmark."),
     recipe: str = typer.Option("synth-v1", "--recipe",
                                help="Train/val/test scenes (the wider recipes keep synth-v1's val/test): synth-v1 (40/5/10) "
-                                    "| synth-v1w (120/5/10) | synth-v1x (240/5/10) | synth-v1y (360/5/10)."),
+                                    "| synth-v1w (120/5/10) | synth-v1x (240/5/10) | synth-v1y (360/5/10) "
+                                    "| synth-v1z (480/5/10)."),
     reuse: Optional[Path] = typer.Option(None, "--reuse",
                                          help="A complete build (e.g. synth-v1) whose scenes this recipe shares: linked, not rendered."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Keep the raw rendered frames (OUT/raw)."),

@@ -86,7 +86,7 @@ SYNTH_V1X = BenchmarkRecipe(name="synth-v1x", scenes=(240, 5, 10))
 #: the gap between train and val pairs widened again (docs/training/HISTORY.md §1, generalisation).
 SYNTH_V1Y = BenchmarkRecipe(name="synth-v1y", scenes=(360, 5, 10))
 #: synth-v1 with 12x the training scenes (synth-v1y's 360 and 120 more), the same val and test: on synth-v1y
-#: val stopped improving while the gap between train and val pairs widened (docs/training/HISTORY.md §1).
+#: val stopped improving while the gap between train and val pairs widened (docs/training/HISTORY.md §0).
 SYNTH_V1Z = BenchmarkRecipe(name="synth-v1z", scenes=(480, 5, 10))
 RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, SYNTH_V1Z)}
 

@@ -291,10 +291,11 @@ def test_ctrl_c_stops_after_the_step_saves_and_resumes(toy, tmp_path, monkeypatc
 
     monkeypatch.setattr(wrapper, "fine_matching_loss", interrupting)
     cfg = TrainConfig(epochs=2, mask_strategy="none", max_steps=4, **FAST)
+    before = signal.getsignal(signal.SIGINT)  # Python's default, or SIG_IGN when the suite runs as a background job
     res = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg)
     assert res.interrupted and res.step == 2  # the interrupted step completed, no further step started
     assert load_checkpoint(res.checkpoint).train_state["step"] == 2
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) is before  # handler restored
     monkeypatch.setattr(wrapper, "fine_matching_loss", real)
     resumed = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg, resume=tmp_path / "run")
     assert not resumed.interrupted and resumed.step == 4

@@ -3,6 +3,8 @@ moved by several random rigid transforms, and print IR / RMSE / RRE / RTE per tr
 
     python bench/eval_realdata.py --model model.onnx [--transforms 5] [--seed 0]
 
+Exits with status FRAME_MISSING when the frame's color.png or depth.png is not there (e.g. without ../shared).
+
 The cloud is the frame's depth back-projected with the PrimeSense intrinsics (fx = fy = 525,
 cx = 319.5, cy = 239.5; depth 5000 units per metre), voxelised at the model's voxel size, then
 moved by T_rand (rotation up to --max-angle degrees about a random axis, translation up to
@@ -11,6 +13,7 @@ moved by T_rand (rotation up to --max-angle degrees about a random axis, transla
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +26,7 @@ from m23d_infer.preprocess.pyramid import voxel_downsample
 TUM = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "tum-frame"
 K_TUM = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
 TUM_DEPTH_SCALE = 5000.0
+FRAME_MISSING = 3  # exit status: no frame to register (scripts/evaluate_run.sh skips this step on it)
 
 
 def random_transform(rng, max_angle_deg: float, max_shift: float) -> np.ndarray:
@@ -46,6 +50,10 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     frame = Path(args.frame)
+    missing = [name for name in ("color.png", "depth.png") if not (frame / name).is_file()]
+    if missing:
+        print(f"no real frame to register: {', '.join(missing)} not found in {frame} (--frame)", file=sys.stderr)
+        sys.exit(FRAME_MISSING)
     image = read_image(frame / "color.png")
     depth = read_depth(frame / "depth.png", TUM_DEPTH_SCALE)
     v, u = np.nonzero(depth > 0)

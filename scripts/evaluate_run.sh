@@ -7,7 +7,7 @@
 #                                                                                    MODELS/m23d-S.onnx
 #   3. m23d eval on test, refined and PnP-only (two processes, one thread each)   -> RECORDS/test-S-refine.json, test-S.json
 #   4. the bundled sample (pose, inliers, success, RMSE, wall time) and overlay   -> RECORDS/sample-S.json, MODELS/overlay-S.png
-#   5. the real TUM frame, 5 random rigid transforms (when ../shared is there)   -> RECORDS/realdata_tum-S-refine.txt
+#   5. the real TUM frame, 5 random rigid transforms (skipped without the frame) -> RECORDS/realdata_tum-S-refine.txt
 #   6. the generalisation check on DATA and on each EXTRA_DATA                    -> RECORDS/generalisation-S[-NAME].{json,txt}
 # Usage: bash scripts/evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]   (DATA: a metadata folder)
 # Environment: MODELS (default: eval-S beside the checkpoint), CAL_EVERY (3), EVAL_EVERY (1), GEN_PAIRS (60).
@@ -80,12 +80,16 @@ print(json.dumps({**{k: result.get(k) for k in keep}, "rmse_m": error, "wall_s":
 PY
 head -9 "$records/sample-$S.json"
 
-tum=../shared/realdata/tum-frame   # bench/eval_realdata.py's default frame
-if [ -f "$tum/color.png" ]; then
-  echo "the real TUM frame ..."
-  python bench/eval_realdata.py --model "$models/m23d-$S.onnx" --transforms 5 > "$records/realdata_tum-$S-refine.txt"
-else
-  echo "skipped the real TUM frame: $tum is not there"
+echo "the real TUM frame ..."
+status=0
+python bench/eval_realdata.py --model "$models/m23d-$S.onnx" --transforms 5 > "$records/realdata_tum-$S-refine.txt" \
+  2> "$models/realdata-stderr.txt" || status=$?
+if [ "$status" = 3 ]; then  # bench/eval_realdata.py's FRAME_MISSING: no frame (e.g. without ../shared)
+  rm "$records/realdata_tum-$S-refine.txt"
+  echo "skipped the real TUM frame: $(cat "$models/realdata-stderr.txt")"
+elif [ "$status" != 0 ]; then
+  cat "$models/realdata-stderr.txt" >&2
+  exit "$status"
 fi
 
 echo "generalisation ..."

@@ -93,8 +93,13 @@ def tiny_scene():
 
 
 @pytest.fixture(scope="session")
-def tiny_checkpoint(tmp_path_factory):
-    """A random-initialised tiny training checkpoint (weights only) and a 2+2-scene toy metadata folder."""
+def make_tiny_checkpoint(tmp_path_factory):
+    """A factory: ``make(cfg=None, provenance=None, **split)`` -> (checkpoint path, toy metadata folder).
+
+    The checkpoint holds a random-initialised matcher of ``cfg`` (default: ``tiny_config()``, 160x160;
+    torch.manual_seed(0)), weights only, with ``provenance``; the folder a 2+2-scene box-room split, 1,500
+    points per cloud, at the config's image size (``split`` overrides ``write_box_room_split``'s arguments).
+    """
     import torch
 
     from m23d.models import build_matcher, save_checkpoint
@@ -102,9 +107,20 @@ def tiny_checkpoint(tmp_path_factory):
     from m23d.train.toy_data import write_box_room_split
     from m23d_infer.config import tiny_config
 
-    cfg = tiny_config()
-    torch.manual_seed(0)
-    folder = tmp_path_factory.mktemp("tiny_checkpoint")
-    ckpt = save_checkpoint(folder / "tiny.pt", build_matcher(cfg), default_neighbor_limits(cfg.points))
-    meta = write_box_room_split(folder / "toy", num_train=2, num_val=2, num_points=1500, seed=0)
-    return ckpt, meta
+    def make(cfg=None, provenance=None, **split):
+        cfg = cfg or tiny_config()
+        torch.manual_seed(0)
+        folder = tmp_path_factory.mktemp("tiny_checkpoint")
+        ckpt = save_checkpoint(folder / "tiny.pt", build_matcher(cfg), default_neighbor_limits(cfg.points),
+                               provenance=provenance)
+        split = {"num_train": 2, "num_val": 2, "num_points": 1500, "seed": 0, "height": cfg.image_height,
+                 "width": cfg.image_width, **split}
+        return ckpt, write_box_room_split(folder / "toy", **split)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(make_tiny_checkpoint):
+    """A random-initialised tiny training checkpoint (weights only) and a 2+2-scene toy metadata folder."""
+    return make_tiny_checkpoint()

@@ -25,6 +25,18 @@ def test_series_are_smoothed_and_in_percent(tmp_path):
     assert list(s["IR"][1]) == pytest.approx([0, 1, 2, 3])
 
 
+def test_a_records_folder_with_the_gzipped_log_reads_the_same(tmp_path):
+    import gzip
+
+    run = _run(tmp_path / "a", 0.001)
+    records = tmp_path / "records"
+    records.mkdir()
+    (records / "train_log.jsonl.gz").write_bytes(gzip.compress((run / "train_log.jsonl").read_bytes()))
+    (records / "val_log.jsonl").write_bytes((run / "val_log.jsonl").read_bytes())
+    a, b = run_series(run, smooth=10), run_series(records, smooth=10)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k][i], b[k][i]) for k in a for i in (0, 1))
+
+
 def test_a_fine_tuned_run_continues_at_its_init_step(tmp_path):
     run = _run(tmp_path / "a", 0.001)
     (run / "train_config.json").write_text(json.dumps({"train": {}, "init_from": {"step": 12000}}))

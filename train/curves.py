@@ -4,10 +4,12 @@
 
 Three panels, x = optimiser step: the coarse and the fine circle loss (``train_log.jsonl``, moving
 average over ``--smooth`` steps) and the validation Inlier Ratio (``val_log.jsonl``, %, once per epoch).
+A run's records folder (``docs/training/<run>``, its training log gzipped as ``train_log.jsonl.gz``) works as well.
 """
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 from pathlib import Path
 
@@ -23,9 +25,15 @@ LEGEND_HEIGHT = 30
 
 
 def _read_jsonl(path: Path) -> list[dict]:
-    if not path.is_file():
-        raise DataError(f"{path} does not exist: pass a run folder written by `m23d train`")
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    """The rows of ``path``, or of ``path.gz`` (a run's committed records) when only that is there."""
+    gzipped = path.with_name(path.name + ".gz")
+    if path.is_file():
+        text = path.read_text()
+    elif gzipped.is_file():
+        text = gzip.decompress(gzipped.read_bytes()).decode()
+    else:
+        raise DataError(f"{path} does not exist: pass a run folder written by `m23d train` (or its records folder)")
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
 def step_offset(run: str | Path) -> int:
@@ -131,7 +139,7 @@ def main(argv=None) -> None:
     import cv2
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", help="run folders (train_log.jsonl, val_log.jsonl)")
+    p.add_argument("runs", nargs="+", help="run folders (train_log.jsonl[.gz], val_log.jsonl)")
     p.add_argument("-o", "--out", required=True, help="PNG to write")
     p.add_argument("--names", nargs="+", default=None, help="legend names (default: folder names)")
     p.add_argument("--smooth", type=int, default=250, help="moving average of the losses, in steps")

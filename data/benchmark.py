@@ -88,7 +88,10 @@ SYNTH_V1Y = BenchmarkRecipe(name="synth-v1y", scenes=(360, 5, 10))
 #: synth-v1 with 12x the training scenes (synth-v1y's 360 and 120 more), the same val and test: on synth-v1y
 #: val stopped improving while the gap between train and val pairs widened (docs/training/HISTORY.md §0).
 SYNTH_V1Z = BenchmarkRecipe(name="synth-v1z", scenes=(480, 5, 10))
-RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, SYNTH_V1Z)}
+#: synth-v1 with 15x the training scenes (synth-v1z's 480 and 120 more), the same val and test: on synth-v1z
+#: val stopped improving over two sessions while the training losses still fell (docs/training/HISTORY.md §Z).
+SYNTH_V1_600 = BenchmarkRecipe(name="synth-v1-600", scenes=(600, 5, 10))
+RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, SYNTH_V1Z, SYNTH_V1_600)}
 
 
 def describe_recipes() -> str:

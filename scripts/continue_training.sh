@@ -1,26 +1,26 @@
 #!/usr/bin/env bash
 # Continue the default model's training run (lite, M23D) for MINUTES of wall clock, on a machine that
-# may have nothing but this repository: build synth-v1z if it is missing (from synth-v1y's, synth-v1x's or
-# synth-v1w's scenes when such a build is there, else from nothing), restore runs/lite-m23d-z from the carried
-# state (checkpoints/README.md) or, the first time, start it from lite-m23d-y's carried weights; train; then
-# write the state and the records back into the repository (checkpoints/, docs/training/lite-m23d-z/).
+# may have nothing but this repository: build synth-v1-600 if it is missing (from synth-v1z's, synth-v1y's,
+# synth-v1x's or synth-v1w's scenes when such a build is there, else from nothing), restore runs/lite-m23d-600
+# from the carried state (checkpoints/README.md) or, the first time, start it from lite-m23d-z's carried weights;
+# train; then write the state and the records back into the repository (checkpoints/, docs/training/lite-m23d-600/).
 # Usage: bash scripts/continue_training.sh MINUTES   (after scripts/setup.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 minutes=${1:?usage: continue_training.sh MINUTES}
-run=runs/lite-m23d-z
-records=docs/training/lite-m23d-z
-carried=checkpoints/lite-m23d-z-last.pt
-init=checkpoints/lite-m23d-y-last.pt   # lite-m23d-y at 34,055 own steps (120,896 in all) on synth-v1y: this run's start
-data=datasets/synth-v1z/metadata
+run=runs/lite-m23d-600
+records=docs/training/lite-m23d-600
+carried=checkpoints/lite-m23d-600-last.pt
+init=checkpoints/lite-m23d-z-last.pt   # lite-m23d-z at 28,728 own steps (149,624 in all) on synth-v1z: this run's start
+data=datasets/synth-v1-600/metadata
 source .venv/bin/activate
 
 if [ ! -f "$data/train.pkl" ]; then
   reuse=()
-  for prev in synth-v1y synth-v1x synth-v1w; do  # the widest earlier build: its scenes are linked, not rendered
+  for prev in synth-v1z synth-v1y synth-v1x synth-v1w; do  # the widest earlier build: its scenes are linked, not rendered
     if [ -f "datasets/$prev/$prev.json" ]; then reuse=(--reuse "datasets/$prev"); break; fi
   done
-  m23d data synth-v1 datasets/synth-v1z --recipe synth-v1z "${reuse[@]}" --quiet
+  m23d data synth-v1 datasets/synth-v1-600 --recipe synth-v1-600 "${reuse[@]}" --quiet
 fi
 start=(--resume "$run")
 if [ ! -f "$run/last.pt" ]; then
@@ -30,7 +30,7 @@ if [ ! -f "$run/last.pt" ]; then
     zcat "$records/train_log.jsonl.gz" > "$run/train_log.jsonl"
     cp "$records/val_log.jsonl" "$run/val_log.jsonl"
     echo "restored $run from $carried"
-  else  # the first session of this run: a fresh optimiser and schedule at lr 3e-5, the rest as lite-m23d-y
+  else  # the first session of this run: a fresh optimiser and schedule at lr 3e-5, the rest as lite-m23d-z
     start=(--init-from "$init" --lr 3e-5)
     echo "starting $run from $init"
   fi

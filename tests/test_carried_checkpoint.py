@@ -17,8 +17,8 @@ from m23d.train.wrapper import M23DTrainModel
 from m23d_infer.config import get_config
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the carried runs: the current one (lite-m23d-z) and the one whose weights it started from (lite-m23d-y)
-RUNS = ("lite-m23d-y", "lite-m23d-z")
+#: the carried runs: the current one (lite-m23d-600) and the one whose weights it started from (lite-m23d-z)
+RUNS = ("lite-m23d-z", "lite-m23d-600")
 
 
 def _carried_path(run: str) -> Path:

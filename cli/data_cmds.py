@@ -84,7 +84,7 @@ def synth_v1(
     recipe: str = typer.Option("synth-v1", "--recipe",
                                help="Train/val/test scenes (the wider recipes keep synth-v1's val/test): synth-v1 (40/5/10) "
                                     "| synth-v1w (120/5/10) | synth-v1x (240/5/10) | synth-v1y (360/5/10) "
-                                    "| synth-v1z (480/5/10) | synth-v1-600 (600/5/10)."),
+                                    "| synth-v1z (480/5/10) | synth-v1-600 (600/5/10) | synth-v1-720 (720/5/10)."),
     reuse: Optional[Path] = typer.Option(None, "--reuse",
                                          help="A complete build (e.g. synth-v1) whose scenes this recipe shares: linked, not rendered."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Keep the raw rendered frames (OUT/raw)."),

@@ -91,7 +91,10 @@ SYNTH_V1Z = BenchmarkRecipe(name="synth-v1z", scenes=(480, 5, 10))
 #: synth-v1 with 15x the training scenes (synth-v1z's 480 and 120 more), the same val and test: on synth-v1z
 #: val stopped improving over two sessions while the training losses still fell (docs/training/HISTORY.md §Z).
 SYNTH_V1_600 = BenchmarkRecipe(name="synth-v1-600", scenes=(600, 5, 10))
-RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, SYNTH_V1Z, SYNTH_V1_600)}
+#: synth-v1 with 18x the training scenes (synth-v1-600's 600 and 120 more), the same val and test: on synth-v1-600
+#: val and test were flat over the last ~21k steps while the lr decayed to 3.8e-6 (docs/training/HISTORY.md §600).
+SYNTH_V1_720 = BenchmarkRecipe(name="synth-v1-720", scenes=(720, 5, 10))
+RECIPES = {r.name: r for r in (SYNTH_V1, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, SYNTH_V1Z, SYNTH_V1_600, SYNTH_V1_720)}
 
 
 def describe_recipes() -> str:

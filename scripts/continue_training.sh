@@ -1,26 +1,32 @@
 #!/usr/bin/env bash
 # Continue the default model's training run (lite, M23D) for MINUTES of wall clock, on a machine that
-# may have nothing but this repository: build synth-v1-600 if it is missing (from synth-v1z's, synth-v1y's,
-# synth-v1x's or synth-v1w's scenes when such a build is there, else from nothing), restore runs/lite-m23d-600
-# from the carried state (checkpoints/README.md) or, the first time, start it from lite-m23d-z's carried weights;
-# train; then write the state and the records back into the repository (checkpoints/, docs/training/lite-m23d-600/).
+# may have nothing but this repository: build the run's benchmark if it is missing (from the widest earlier
+# build there: its scenes are linked, not rendered; else from nothing), restore the run from its carried state
+# (checkpoints/README.md) or, the first time, start it from the carried weights of the run before; train; then
+# write the state and the records back into the repository (checkpoints/, docs/training/RUN/).
 # Usage: bash scripts/continue_training.sh MINUTES   (after scripts/setup.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 minutes=${1:?usage: continue_training.sh MINUTES}
-run=runs/lite-m23d-600
-records=docs/training/lite-m23d-600
-carried=checkpoints/lite-m23d-600-last.pt
-init=checkpoints/lite-m23d-z-last.pt   # lite-m23d-z at 28,728 own steps (149,624 in all) on synth-v1z: this run's start
-data=datasets/synth-v1-600/metadata
+# the current run: its name, its benchmark recipe, and the run whose carried weights it started from
+# (lite-m23d-600 at 51,413 own steps, 201,037 in all, on synth-v1-600)
+name=lite-m23d-720
+recipe=synth-v1-720
+init_name=lite-m23d-600
+run=runs/$name
+records=docs/training/$name
+carried=checkpoints/$name-last.pt
+init=checkpoints/$init_name-last.pt
+data=datasets/$recipe/metadata
 source .venv/bin/activate
 
 if [ ! -f "$data/train.pkl" ]; then
   reuse=()
-  for prev in synth-v1z synth-v1y synth-v1x synth-v1w; do  # the widest earlier build: its scenes are linked, not rendered
+  # the recipes listed before this one, widest first (each extends the one before it)
+  for prev in $(python -c "from m23d.data.benchmark import RECIPES as R; n = list(R); print(*n[:n.index('$recipe')][::-1])"); do
     if [ -f "datasets/$prev/$prev.json" ]; then reuse=(--reuse "datasets/$prev"); break; fi
   done
-  m23d data synth-v1 datasets/synth-v1-600 --recipe synth-v1-600 "${reuse[@]}" --quiet
+  m23d data synth-v1 "datasets/$recipe" --recipe "$recipe" "${reuse[@]}" --quiet
 fi
 start=(--resume "$run")
 if [ ! -f "$run/last.pt" ]; then
@@ -30,7 +36,7 @@ if [ ! -f "$run/last.pt" ]; then
     zcat "$records/train_log.jsonl.gz" > "$run/train_log.jsonl"
     cp "$records/val_log.jsonl" "$run/val_log.jsonl"
     echo "restored $run from $carried"
-  else  # the first session of this run: a fresh optimiser and schedule at lr 3e-5, the rest as lite-m23d-z
+  else  # the first session of this run: a fresh optimiser and schedule at lr 3e-5, the rest as the run before
     start=(--init-from "$init" --lr 3e-5)
     echo "starting $run from $init"
   fi

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from m23d.data.benchmark import (
-    RECIPES, SYNTH_V1, SYNTH_V1_600, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, SYNTH_V1Z, BenchmarkRecipe, build_benchmark,
+    RECIPES, SYNTH_V1, SYNTH_V1_600, SYNTH_V1_720, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, SYNTH_V1Z, BenchmarkRecipe, build_benchmark,
     describe_recipes,
 )
 from m23d_infer.dataset import read_metadata
@@ -30,19 +30,23 @@ def _same_rows(x: list[dict], y: list[dict]) -> bool:
     )
 
 
-@pytest.mark.parametrize("wide, factor", [(SYNTH_V1W, 3), (SYNTH_V1X, 6), (SYNTH_V1Y, 9), (SYNTH_V1Z, 12), (SYNTH_V1_600, 15)])
+@pytest.mark.parametrize("wide, factor", [(SYNTH_V1W, 3), (SYNTH_V1X, 6), (SYNTH_V1Y, 9), (SYNTH_V1Z, 12), (SYNTH_V1_600, 15),
+                                         (SYNTH_V1_720, 18)])
 def test_wider_recipes_share_synth_v1s_scenes(wide, factor):
     a, b = SYNTH_V1.scene_list(), wide.scene_list()
     assert RECIPES == {"synth-v1": SYNTH_V1, "synth-v1w": SYNTH_V1W, "synth-v1x": SYNTH_V1X, "synth-v1y": SYNTH_V1Y,
-                       "synth-v1z": SYNTH_V1Z, "synth-v1-600": SYNTH_V1_600}
+                       "synth-v1z": SYNTH_V1Z, "synth-v1-600": SYNTH_V1_600,
+                       "synth-v1-720": SYNTH_V1_720}
     assert wide.scenes == (factor * SYNTH_V1.scenes[0],) + SYNTH_V1.scenes[1:]
     assert set(a) <= set(b)  # same names, seeds and splits: val/test identical, train extended
     assert [s for s in b if s[0] != "train"] == [s for s in a if s[0] != "train"]
 
 
-def test_each_wider_recipe_extends_the_previous():  # so each build can reuse the one before
-    assert (set(SYNTH_V1W.scene_list()) <= set(SYNTH_V1X.scene_list()) <= set(SYNTH_V1Y.scene_list())
-            <= set(SYNTH_V1Z.scene_list()) <= set(SYNTH_V1_600.scene_list()))
+def test_each_recipe_extends_the_one_before_it():
+    # so each build can reuse the one before; scripts/continue_training.sh reuses the widest earlier build in this order
+    recipes = list(RECIPES.values())
+    for narrow, wide in zip(recipes, recipes[1:]):
+        assert set(narrow.scene_list()) < set(wide.scene_list())
 
 
 def test_cli_recipe_help_lists_every_recipe():  # typed out in the CLI: importing the recipes costs 0.8 s per start

@@ -17,8 +17,8 @@ from m23d.train.wrapper import M23DTrainModel
 from m23d_infer.config import get_config
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the carried runs: the current one (lite-m23d-600) and the one whose weights it started from (lite-m23d-z)
-RUNS = ("lite-m23d-z", "lite-m23d-600")
+#: the carried runs: the current one (lite-m23d-720) and the one whose weights it started from (lite-m23d-600)
+RUNS = ("lite-m23d-600", "lite-m23d-720")
 
 
 def _carried_path(run: str) -> Path:

@@ -61,3 +61,13 @@ def test_picture_has_one_colour_per_run(tmp_path):
 def test_missing_run_folder_is_a_data_error(tmp_path):
     with pytest.raises(DataError, match="train_log.jsonl"):
         run_series(tmp_path / "nope", 10)
+
+
+def test_a_long_legend_wraps_onto_more_rows(tmp_path):
+    runs = [_run(tmp_path / n, 0.001) for n in "abc"]
+    names = [f"a rather long legend name number {k}" for k in range(3)]
+    pic = draw_curves(runs, names, smooth=5, panel_size=(150, 200))  # 450 px: one name per row
+    assert pic.shape == (200 + 3 * LEGEND_HEIGHT, 450, 3)
+    for k, colour in enumerate(COLOURS[:3]):  # each name in its own row
+        row = pic[200 + k * LEGEND_HEIGHT:200 + (k + 1) * LEGEND_HEIGHT].astype(int)
+        assert (np.abs(row - colour).sum(-1) == 0).sum() > 20

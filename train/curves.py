@@ -107,27 +107,40 @@ def _panel(canvas, box, series, title):
             cv2.circle(canvas, tuple(int(v) for v in line[0]), 3, colour, -1)
 
 
-def _legend(canvas, y: int, names: list[str]) -> None:
-    """One row under the panels: a line in each run's colour and its name (never over the curves)."""
+def _legend_layout(names: list[str], width: int) -> list[tuple[int, int]]:
+    """(x, row) of each name's entry: left to right, wrapping onto a new row where the next would not fit."""
     import cv2
 
-    x = 60
-    for k, name in enumerate(names):
-        colour = COLOURS[k % len(COLOURS)]
-        cv2.line(canvas, (x, y), (x + 24, y), colour, 3, cv2.LINE_AA)
-        cv2.putText(canvas, name, (x + 30, y + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+    places, x, row = [], 60, 0
+    for name in names:
         (tw, _), _ = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        if x > 60 and x + 30 + tw > width:
+            x, row = 60, row + 1
+        places.append((x, row))
         x += 30 + tw + 28
+    return places
+
+
+def _legend(canvas, y: int, names: list[str]) -> None:
+    """Rows under the panels, from y: a line in each run's colour and its name (never over the curves)."""
+    import cv2
+
+    for k, (name, (x, row)) in enumerate(zip(names, _legend_layout(names, canvas.shape[1]))):
+        colour = COLOURS[k % len(COLOURS)]
+        yr = y + row * LEGEND_HEIGHT
+        cv2.line(canvas, (x, yr), (x + 24, yr), colour, 3, cv2.LINE_AA)
+        cv2.putText(canvas, name, (x + 30, yr + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
 
 
 def draw_curves(runs: list[str | Path], names: list[str] | None = None, smooth: int = 250,
                 panel_size: tuple[int, int] = (420, 300)) -> np.ndarray:
-    """(H + LEGEND_HEIGHT, 3 W, 3) uint8 BGR picture of the runs' curves: the panels (W x H each) side by
-    side, one legend row under them."""
+    """(H + R LEGEND_HEIGHT, 3 W, 3) uint8 BGR picture of the runs' curves: the panels (W x H each) side by
+    side, R legend rows under them (as many as the names need)."""
     names = names or [Path(r).name for r in runs]
     data = [run_series(r, smooth) for r in runs]
     w, h = panel_size
-    canvas = np.full((h + LEGEND_HEIGHT, w * len(PANELS), 3), 255, np.uint8)
+    rows = 1 + max(row for _, row in _legend_layout(names, w * len(PANELS)))
+    canvas = np.full((h + rows * LEGEND_HEIGHT, w * len(PANELS), 3), 255, np.uint8)
     for i, (key, title) in enumerate(PANELS):
         label = title + (f" (mean of {smooth} steps)" if key != "IR" else "")
         _panel(canvas, (i * w, 0, w, h), [d[key] for d in data], label)

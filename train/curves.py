@@ -111,21 +111,23 @@ def _legend_layout(names: list[str], width: int) -> list[tuple[int, int]]:
     """(x, row) of each name's entry: left to right, wrapping onto a new row where the next would not fit."""
     import cv2
 
-    places, x, row = [], 60, 0
+    left = 60
+    places, x, row = [], left, 0
     for name in names:
         (tw, _), _ = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
-        if x > 60 and x + 30 + tw > width:
-            x, row = 60, row + 1
+        if x > left and x + 30 + tw > width:
+            x, row = left, row + 1
         places.append((x, row))
         x += 30 + tw + 28
     return places
 
 
-def _legend(canvas, y: int, names: list[str]) -> None:
-    """Rows under the panels, from y: a line in each run's colour and its name (never over the curves)."""
+def _legend(canvas, y: int, names: list[str], places: list[tuple[int, int]]) -> None:
+    """Rows under the panels, from y, at ``_legend_layout``'s places: a line in each run's colour and its name
+    (never over the curves)."""
     import cv2
 
-    for k, (name, (x, row)) in enumerate(zip(names, _legend_layout(names, canvas.shape[1]))):
+    for k, (name, (x, row)) in enumerate(zip(names, places)):
         colour = COLOURS[k % len(COLOURS)]
         yr = y + row * LEGEND_HEIGHT
         cv2.line(canvas, (x, yr), (x + 24, yr), colour, 3, cv2.LINE_AA)
@@ -139,12 +141,13 @@ def draw_curves(runs: list[str | Path], names: list[str] | None = None, smooth: 
     names = names or [Path(r).name for r in runs]
     data = [run_series(r, smooth) for r in runs]
     w, h = panel_size
-    rows = 1 + max(row for _, row in _legend_layout(names, w * len(PANELS)))
+    places = _legend_layout(names, w * len(PANELS))
+    rows = 1 + max(row for _, row in places)
     canvas = np.full((h + rows * LEGEND_HEIGHT, w * len(PANELS), 3), 255, np.uint8)
     for i, (key, title) in enumerate(PANELS):
         label = title + (f" (mean of {smooth} steps)" if key != "IR" else "")
         _panel(canvas, (i * w, 0, w, h), [d[key] for d in data], label)
-    _legend(canvas, h + LEGEND_HEIGHT // 2, names)
+    _legend(canvas, h + LEGEND_HEIGHT // 2, names, places)
     return canvas
 
 

@@ -6,6 +6,7 @@ Random-initialised weights; one synthetic input (models.example_inputs) at the
 config's native size; each run is one full forward pass; runs of the three
 back ends are interleaved so machine drift hits them alike. Prints medians.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,13 +17,13 @@ from pathlib import Path
 
 import torch
 
-from m23d_infer import graph_io
-from m23d_infer.config import get_config
-from m23d_infer.graph import MatcherGraph
 from m23d.export import VerifyCase, export_matcher, relative_error
 from m23d.export.onnx_export import case_inputs, run_eager
 from m23d.models import build_matcher
 from m23d.models.example_inputs import default_neighbor_limits
+from m23d_infer import graph_io
+from m23d_infer.config import get_config
+from m23d_infer.graph import MatcherGraph
 
 
 def main() -> None:
@@ -46,7 +47,9 @@ def main() -> None:
     graphs = {}
     with tempfile.TemporaryDirectory() as tmp:
         for exporter in args.exporters.split(","):
-            report = export_matcher(matcher, cfg, limits, Path(tmp) / f"{exporter}.onnx", verify=False, exporter=exporter)
+            report = export_matcher(
+                matcher, cfg, limits, Path(tmp) / f"{exporter}.onnx", verify=False, exporter=exporter
+            )
             graphs[exporter] = MatcherGraph(report.path, providers=["CPUExecutionProvider"], num_threads=args.threads)
             print(f"{exporter}: export {report.export_seconds:.1f} s, {report.file_bytes / 1e6:.1f} MB")
         ref = run_eager(matcher, inputs)  # warm-up

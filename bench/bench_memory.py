@@ -1,4 +1,4 @@
-"""Resident memory over many ``Registrar.register`` calls (issue 7, part 5: no growth over 200 calls).
+"""Resident memory over many ``Registrar.register`` calls (the aim: no growth over 200 calls).
 
     python bench/bench_memory.py --config tiny                     # random tiny model, 160x160, ~3k points
     python bench/bench_memory.py --config small --points 20000     # random small model, 240x320, ~20k points
@@ -15,6 +15,7 @@ at the end: growth that malloc_trim gives back is allocator caching, not a leak.
 torch; the runtime itself never imports it). With random weights RANSAC runs to its iteration
 limit, so each call is a worst case in time, not in memory.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -94,8 +95,11 @@ def run(model: Path, calls: int, threads: int | None, num_points: int | None, se
     data = input_sets(reg.config, num_points, sets)
     marks = sorted({1, *[round(calls * k / 4) for k in range(1, 5)]})
     rows, times = [], []
-    print(f"{model.name} ({reg.config.name}, {reg.config.image_width}x{reg.config.image_height}): {calls} register() "
-          f"calls cycling {len(data)} input set(s) of {[len(d[1]) for d in data]} points, {threads} threads", flush=True)
+    print(
+        f"{model.name} ({reg.config.name}, {reg.config.image_width}x{reg.config.image_height}): {calls} register() "
+        f"calls cycling {len(data)} input set(s) of {[len(d[1]) for d in data]} points, {threads} threads",
+        flush=True,
+    )
     base = rss_mib()
     window: list[float] = []
     for i in range(1, calls + 1):
@@ -109,8 +113,11 @@ def run(model: Path, calls: int, threads: int | None, num_points: int | None, se
             gc.collect()
             rows.append({"call": i, "rss_mib": rss_mib(), "window_max_mib": max(window)})
             window = []
-            print(f"  call {i:4d}: RSS {rows[-1]['rss_mib']:8.1f} MiB (max since the last mark "
-                  f"{rows[-1]['window_max_mib']:8.1f} MiB)", flush=True)
+            print(
+                f"  call {i:4d}: RSS {rows[-1]['rss_mib']:8.1f} MiB (max since the last mark "
+                f"{rows[-1]['window_max_mib']:8.1f} MiB)",
+                flush=True,
+            )
     trimmed = rss_mib() if malloc_trim() else float("nan")
     # RSS after a call depends on which input set ran last; compare the maxima over the windows between marks.
     first = rows[0]["window_max_mib"]
@@ -127,7 +134,9 @@ def run(model: Path, calls: int, threads: int | None, num_points: int | None, se
         "rows": rows,
         "growth_from_call1_mib": last - first,
         "growth_from_warm_mib": last - warm,
-        "growth_per_call_after_warm_kib": 1024 * (last - warm) / max(calls - rows[1]["call"], 1) if len(rows) > 1 else 0.0,
+        "growth_per_call_after_warm_kib": 1024 * (last - warm) / max(calls - rows[1]["call"], 1)
+        if len(rows) > 1
+        else 0.0,
         "rss_after_malloc_trim_mib": trimmed,
         "peak_rss_mib": peak_rss_mib(),
         "median_call_s": float(np.median(times)),
@@ -154,11 +163,13 @@ def main(argv=None) -> int:
             model = export_random(args.config, Path(tmp))
             print(f"exported a random {args.config} model in {time.perf_counter() - t:.0f} s", flush=True)
         out = run(model, args.calls, args.threads, args.points, 1 if args.same else args.sets)
-    print(f"growth of the window maxima: {out['growth_from_call1_mib']:+.1f} MiB from call 1, "
-          f"{out['growth_from_warm_mib']:+.1f} MiB from call {out['rows'][1]['call']} "
-          f"({out['growth_per_call_after_warm_kib']:+.1f} KiB/call); "
-          f"after malloc_trim {out['rss_after_malloc_trim_mib']:.1f} MiB; peak {out['peak_rss_mib']:.1f} MiB; "
-          f"median call {1000 * out['median_call_s']:.0f} ms")
+    print(
+        f"growth of the window maxima: {out['growth_from_call1_mib']:+.1f} MiB from call 1, "
+        f"{out['growth_from_warm_mib']:+.1f} MiB from call {out['rows'][1]['call']} "
+        f"({out['growth_per_call_after_warm_kib']:+.1f} KiB/call); "
+        f"after malloc_trim {out['rss_after_malloc_trim_mib']:.1f} MiB; peak {out['peak_rss_mib']:.1f} MiB; "
+        f"median call {1000 * out['median_call_s']:.0f} ms"
+    )
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
     return 0

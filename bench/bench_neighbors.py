@@ -8,6 +8,7 @@ stage-0 voxel (2.5 cm), box sized so that the faces are fully occupied (about
 (a) one stage-0 self query at r_0 with K_0, (b) the whole build_point_pyramid
 (all stages, one index per level), (c) partition_points, per backend.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,7 +49,9 @@ def main():
     cfg = paper_config()
     pc = cfg.points
     r0 = pc.radii()[0]
-    print(f"{'points':>7} {'backend':>8} {'self r0 ms':>11} {'pyramid ms':>11} {'partition ms':>13}  limits  N_i  mean K0")
+    print(
+        f"{'points':>7} {'backend':>8} {'self r0 ms':>11} {'pyramid ms':>11} {'partition ms':>13}  limits  N_i  mean K0"
+    )
     for n in (20_000, 50_000):
         p0 = room_cloud(n, pc.voxel_size)
         limits = pyramid.calibrate_neighbor_limits([p0], pc)
@@ -58,7 +61,10 @@ def main():
             pp = pyramid.build_point_pyramid(p0, pc, limits, backend=backend)
             t_part = median_ms(lambda: patches.partition_points(p0, pp.points[-1], cfg.patches), args.repeats)
             k0 = float((pp.neighbors[0] < len(p0)).sum(1).mean())
-            print(f"{len(p0):>7} {backend:>8} {t_self:>11.1f} {t_pyr:>11.1f} {t_part:>13.1f}  {limits} {pp.lengths()} {k0:.1f}")
+            print(
+                f"{len(p0):>7} {backend:>8} {t_self:>11.1f} {t_pyr:>11.1f} {t_part:>13.1f}  "
+                f"{limits} {pp.lengths()} {k0:.1f}"
+            )
 
 
 if __name__ == "__main__":

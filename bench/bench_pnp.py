@@ -10,6 +10,7 @@ and confidence 0.99999. A trial fails when success is False or the rotation
 error > 1 deg or the translation error > 5 cm. Prints failures/trials, median
 ms and median rotation / translation error of the successes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,11 +28,13 @@ def random_rotation(rng):
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def synthetic(n, outlier_ratio, rng, noise_px=1.0, hw=(480, 640)):
@@ -66,8 +69,10 @@ def main():
         cfg = MatchingConfig(pnp_iterations=args.iterations)
     ratios = [float(r) for r in args.ratios.split(",")]
     methods = [m for m in args.methods.split(",") if m in PNP_METHODS]
-    print(f"n={args.n}, trials={args.trials}, thr={cfg.pnp_reprojection_px}px, iters={cfg.pnp_iterations}, "
-          f"conf={cfg.pnp_confidence}")
+    print(
+        f"n={args.n}, trials={args.trials}, thr={cfg.pnp_reprojection_px}px, iters={cfg.pnp_iterations}, "
+        f"conf={cfg.pnp_confidence}"
+    )
     head = "".join(f" | {int(r * 100)}% out: fail  ms  rot° ".ljust(33) for r in ratios)
     print(f"{'method':<14}{head}")
     for m in methods:

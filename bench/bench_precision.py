@@ -7,9 +7,10 @@ For the fp32 model and each int8 variant (``m23d.export.quantize.OP_SETS``): the
 ``register()``'s median time at the model's native size with 20 k points (fresh subprocess per
 case, as ``m23d bench``), the file size, and IR / FMR / RR / RRE / RTE on the val subsample with
 the change against fp32. A mode pays when its graph is >= 1.1x faster (at the first
-``--threads`` value) and keeps RR within 1 point (issue 6); the table says so per variant.
+``--threads`` value) and keeps RR within 1 point; the table says so per variant.
 Without a GPU, fp16 is not measured (ONNX Runtime's CPU provider runs fp16 graphs no faster).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,7 +24,7 @@ from m23d.bench.runtime import _run_worker, make_inputs
 
 #: A precision mode pays when its graph is at least this much faster (beyond run-to-run noise) ...
 MIN_SPEEDUP = 1.1
-#: ... and keeps RR within this many points of fp32 (issue 6).
+#: ... and keeps RR within this many points of fp32.
 MAX_RR_LOSS_POINTS = 1.0
 
 
@@ -47,15 +48,24 @@ def run(args) -> dict:
     for ops in args.ops:
         variants[f"int8-{ops}"] = quantize_model(fp32, cache / f"{fp32.stem}-int8-{ops}.onnx", ops=ops).output
     inputs = make_inputs(cfg.points.voxel_size, cfg.image_size(), args.points, cache / "inputs.npz")
-    results = {"model": str(fp32), "config": cfg.name, "size": list(cfg.image_size()), "points": args.points,
-               "date": time.strftime("%Y-%m-%d %H:%M"), "runs": args.runs, "val": args.val, "every": args.every,
-               "variants": {}}
+    results = {
+        "model": str(fp32),
+        "config": cfg.name,
+        "size": list(cfg.image_size()),
+        "points": args.points,
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "runs": args.runs,
+        "val": args.val,
+        "every": args.every,
+        "variants": {},
+    }
     for name, path in variants.items():
         row = {"file": str(path), "mib": path.stat().st_size / 2**20, "timing": {}}
         for t in args.threads:
             print(f"[precision] {name}: timing, {t} thread(s) ...", file=sys.stderr, flush=True)
-            stages = _run_worker("runtime", t, model=str(path), inputs=str(inputs), runs=args.runs,
-                                 warmup=args.warmup)["stages"]
+            stages = _run_worker("runtime", t, model=str(path), inputs=str(inputs), runs=args.runs, warmup=args.warmup)[
+                "stages"
+            ]
             row["timing"][str(t)] = {"graph_s": stages["graph"]["median"], "total_s": stages["total"]["median"]}
         if args.val:
             print(f"[precision] {name}: accuracy on {args.val} ...", file=sys.stderr, flush=True)
@@ -68,7 +78,9 @@ def run(args) -> dict:
         if "accuracy" in row:
             row["rr_change_points"] = 100 * (row["accuracy"]["rr"] - base["accuracy"]["rr"])
             row["ir_change_points"] = 100 * (row["accuracy"]["ir"] - base["accuracy"]["ir"])
-            row["pays"] = bool(row["graph_speedup"][t] >= MIN_SPEEDUP and row["rr_change_points"] >= -MAX_RR_LOSS_POINTS)
+            row["pays"] = bool(
+                row["graph_speedup"][t] >= MIN_SPEEDUP and row["rr_change_points"] >= -MAX_RR_LOSS_POINTS
+            )
     return results
 
 
@@ -83,14 +95,21 @@ def format_table(results: dict) -> str:
         cells += [f"{1000 * r['timing'][t]['graph_s']:.0f}" for t in threads]
         cells += [f"{r['graph_speedup'][t]:.2f}x" for t in threads]
         if acc:
-            cells += [f"{100 * acc['ir']:.1f}", f"{100 * acc['fmr']:.1f}", f"{100 * acc['rr']:.1f}",
-                      f"{r['ir_change_points']:+.1f}", f"{r['rr_change_points']:+.1f}",
-                      "-" if name == "fp32" else ("yes" if r["pays"] else "no")]
+            cells += [
+                f"{100 * acc['ir']:.1f}",
+                f"{100 * acc['fmr']:.1f}",
+                f"{100 * acc['rr']:.1f}",
+                f"{r['ir_change_points']:+.1f}",
+                f"{r['rr_change_points']:+.1f}",
+                "-" if name == "fp32" else ("yes" if r["pays"] else "no"),
+            ]
         else:
             cells += ["-"] * 6
         rows.append(cells)
-    title = (f"{results['config']} {results['size'][0]}x{results['size'][1]}, {results['points']} points, "
-             f"median of {results['runs']} runs; accuracy on {results['val'] or '(not measured)'} every {results['every']}")
+    title = (
+        f"{results['config']} {results['size'][0]}x{results['size'][1]}, {results['points']} points, "
+        f"median of {results['runs']} runs; accuracy on {results['val'] or '(not measured)'} every {results['every']}"
+    )
     return title + "\n" + text_table(head, rows)
 
 

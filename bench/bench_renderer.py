@@ -8,6 +8,7 @@ and texture generation excluded, PNG encoding reported separately). Target:
 >= 5 frames/s at 480x640 on 2 cores. Wall time and process CPU time are both
 printed; on a shared machine the CPU time per frame is the steadier number.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,8 +42,10 @@ def main() -> None:
     poses = sequence_poses(layout, a.seed, 0, cfg)
     r.render(poses[0], K, h, w, frame_rng(a.seed, 0, 0), cfg.depth, cfg.colour, color=not a.depth_only)  # warm-up
     wall0, cpu0 = time.perf_counter(), time.process_time()
-    frames = [r.render(T, K, h, w, frame_rng(a.seed, 0, i), cfg.depth, cfg.colour, color=not a.depth_only)
-              for i, T in enumerate(poses)]
+    frames = [
+        r.render(T, K, h, w, frame_rng(a.seed, 0, i), cfg.depth, cfg.colour, color=not a.depth_only)
+        for i, T in enumerate(poses)
+    ]
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     t = time.perf_counter()
     for f in frames:
@@ -50,13 +53,24 @@ def main() -> None:
         if f.color is not None:
             cv2.imencode(".png", f.color)
     t_png = (time.perf_counter() - t) / len(frames)
-    print(json.dumps({
-        "size": f"{h}x{w}", "frames": len(frames), "colour": not a.depth_only, "shadows": not a.no_shadows,
-        "triangles": layout.mesh.num_triangles, "cpu_count": os.cpu_count(),
-        "fps_wall": round(len(frames) / wall, 2), "ms_per_frame_wall": round(1000 * wall / len(frames), 1),
-        "ms_per_frame_cpu": round(1000 * cpu / len(frames), 1), "png_encode_ms_per_frame": round(1000 * t_png, 1),
-        "layout_s": round(t_layout, 2), "load_average": [round(x, 2) for x in os.getloadavg()],
-    }))
+    print(
+        json.dumps(
+            {
+                "size": f"{h}x{w}",
+                "frames": len(frames),
+                "colour": not a.depth_only,
+                "shadows": not a.no_shadows,
+                "triangles": layout.mesh.num_triangles,
+                "cpu_count": os.cpu_count(),
+                "fps_wall": round(len(frames) / wall, 2),
+                "ms_per_frame_wall": round(1000 * wall / len(frames), 1),
+                "ms_per_frame_cpu": round(1000 * cpu / len(frames), 1),
+                "png_encode_ms_per_frame": round(1000 * t_png, 1),
+                "layout_s": round(t_layout, 2),
+                "load_average": [round(x, 2) for x in os.getloadavg()],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

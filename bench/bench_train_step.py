@@ -12,6 +12,7 @@ settings and neighbour limits (the losses and matches of a trained model); other
 ``--config`` model with limits calibrated on the first pairs. The same pairs and step seeds are used
 for every --threads value. Needs torch (the training extra).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -98,15 +99,28 @@ def main(argv=None) -> int:
                 for name, dt in zip(parts, (b - a, c - b, d - c)):
                     parts[name].append(dt)
         total = [sum(x) for x in zip(*parts.values())]
-        row = {"threads": threads, **{f"{k}_ms": 1e3 * statistics.mean(v) for k, v in parts.items()},
-               "step_ms": 1e3 * statistics.mean(total), "step_median_ms": 1e3 * statistics.median(total)}
+        row = {
+            "threads": threads,
+            **{f"{k}_ms": 1e3 * statistics.mean(v) for k, v in parts.items()},
+            "step_ms": 1e3 * statistics.mean(total),
+            "step_median_ms": 1e3 * statistics.median(total),
+        }
         rows.append(row)
-        print(f"threads {threads}: step {row['step_ms']:.0f} ms (median {row['step_median_ms']:.0f}) = forward "
-              f"{row['forward_ms']:.0f} + backward {row['backward_ms']:.0f} + optimiser {row['optimizer_ms']:.0f}")
+        print(
+            f"threads {threads}: step {row['step_ms']:.0f} ms (median {row['step_median_ms']:.0f}) = forward "
+            f"{row['forward_ms']:.0f} + backward {row['backward_ms']:.0f} + optimiser {row['optimizer_ms']:.0f}"
+        )
     print(f"loading a pair (not in the steps): {1e3 * load_s:.0f} ms; {args.steps} steps after {args.warmup} warm-up")
     if args.json:
-        result = {"data": str(args.data), "checkpoint": args.checkpoint, "config": cfg.name,
-                  "mask_strategy": tcfg.mask_strategy, "steps": args.steps, "load_ms": 1e3 * load_s, "rows": rows}
+        result = {
+            "data": str(args.data),
+            "checkpoint": args.checkpoint,
+            "config": cfg.name,
+            "mask_strategy": tcfg.mask_strategy,
+            "steps": args.steps,
+            "load_ms": 1e3 * load_s,
+            "rows": rows,
+        }
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
 

@@ -1,4 +1,4 @@
-"""Calibrate the acceptance rule behind ``Registration.success`` (issue 7, part 2).
+"""Calibrate the acceptance rule behind ``Registration.success``.
 
     python bench/calibrate_acceptance.py --model M.onnx --val data/synth-v1/metadata/val.pkl \\
         --test data/synth-v1/metadata/test.pkl --records records.json [--write-model calibrated.onnx]
@@ -29,11 +29,14 @@ What it does:
    measures the chosen rule on *test*.
 4. ``--write-model OUT`` writes a copy of the model whose metadata config carries the chosen
    thresholds (``MatchingConfig.min_inliers``, ``min_inlier_ratio``, ``min_inlier_coverage``), so
-   ``Registrar(OUT)`` applies the rule; or set them in the config presets and re-export.
+   ``Registrar(OUT)`` applies the rule. ``--write-checkpoint CKPT`` stores the rule in the
+   checkpoint the model was exported from (its provenance's ``acceptance_rule``, with how it was
+   calibrated), so that ``m23d export CKPT`` gives a model with this rule again.
 
 The logic (mismatch pairing, rule evaluation, selection) is plain functions over record dicts,
 tested in tests/test_calibrate_acceptance.py on synthetic records.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -103,23 +106,47 @@ def open_registrar(model, seed: int = 0, num_threads: int | None = None):
     return _NoRule(model, seed=seed, num_threads=num_threads)
 
 
-def _record(reg, split: str, kind: str, scene: str, cloud_scene: str, image_file: str, cloud_file: str,
-            rmse: float, error: str = "") -> dict:
+def _record(
+    reg,
+    split: str,
+    kind: str,
+    scene: str,
+    cloud_scene: str,
+    image_file: str,
+    cloud_file: str,
+    rmse: float,
+    error: str = "",
+) -> dict:
     n = 0 if reg is None else int(reg.num_correspondences)
     k = 0 if reg is None else int(reg.num_inliers)
     return {
-        "split": split, "kind": kind, "scene": scene, "cloud_scene": cloud_scene,
-        "image_file": image_file, "cloud_file": cloud_file,
+        "split": split,
+        "kind": kind,
+        "scene": scene,
+        "cloud_scene": cloud_scene,
+        "image_file": image_file,
+        "cloud_file": cloud_file,
         "pose_found": bool(reg is not None and reg.success),
-        "num_correspondences": n, "num_inliers": k, "inlier_ratio": k / n if n else 0.0,
+        "num_correspondences": n,
+        "num_inliers": k,
+        "inlier_ratio": k / n if n else 0.0,
         "coverage": 0.0 if reg is None else float(reg.inlier_coverage),
-        "rmse": float(rmse), "reason": error or ("" if reg is None else str(reg.reason)),
+        "rmse": float(rmse),
+        "reason": error or ("" if reg is None else str(reg.reason)),
     }
 
 
-def collect(entries: Sequence[dict], root, registrar, split: str, mismatched_per_pair: int = 1,
-            use_depth: bool = False, load: Callable | None = None, log: Callable[[str], None] = print,
-            seed: int = 0) -> list[dict]:
+def collect(
+    entries: Sequence[dict],
+    root,
+    registrar,
+    split: str,
+    mismatched_per_pair: int = 1,
+    use_depth: bool = False,
+    load: Callable | None = None,
+    log: Callable[[str], None] = print,
+    seed: int = 0,
+) -> list[dict]:
     """Register the real and mismatched pairs of one split; one record per registration."""
     from m23d_infer.errors import M23DError
     from m23d_infer.metrics import rmse as rmse_fn
@@ -148,8 +175,9 @@ def collect(entries: Sequence[dict], root, registrar, split: str, mismatched_per
         for n, (i, j) in enumerate(partners):
             a, b = load(entries[i], root, cache), load(entries[j], root, cache)
             reg, err = register(a.image, b.cloud, a.K, a.depth)
-            records.append(_record(reg, split, "mismatched", a.scene_name, b.scene_name, a.image_file, b.cloud_file,
-                                   math.inf, err))
+            records.append(
+                _record(reg, split, "mismatched", a.scene_name, b.scene_name, a.image_file, b.cloud_file, math.inf, err)
+            )
             if (n + 1) % 20 == 0 or n + 1 == len(partners):
                 log(f"  {split}: {n + 1}/{len(partners)} mismatched pairs")
     return records
@@ -171,8 +199,12 @@ class Features:
         self.scenes = np.array([x["scene"] for x in r], dtype=object)
 
     def accepts(self, rule: Rule) -> np.ndarray:
-        return (self.found & (self.inliers >= rule.min_inliers) & (self.ratio >= rule.min_inlier_ratio)
-                & (self.coverage >= rule.min_inlier_coverage))
+        return (
+            self.found
+            & (self.inliers >= rule.min_inliers)
+            & (self.ratio >= rule.min_inlier_ratio)
+            & (self.coverage >= rule.min_inlier_coverage)
+        )
 
 
 def accepts(records: Sequence[dict], rule: Rule) -> np.ndarray:
@@ -227,9 +259,13 @@ def _strictness(row: dict) -> tuple:
     return (rule.min_inliers, rule.min_inlier_ratio, rule.min_inlier_coverage)
 
 
-def choose_rule(records: Sequence[dict], max_false_success: float = DEFAULT_MAX_FALSE_SUCCESS,
-                max_rr_loss: float = DEFAULT_MAX_RR_LOSS, rules: Iterable[Rule] | None = None,
-                coverage_grid: int = 4) -> tuple[dict, list[dict], bool]:
+def choose_rule(
+    records: Sequence[dict],
+    max_false_success: float = DEFAULT_MAX_FALSE_SUCCESS,
+    max_rr_loss: float = DEFAULT_MAX_RR_LOSS,
+    rules: Iterable[Rule] | None = None,
+    coverage_grid: int = 4,
+) -> tuple[dict, list[dict], bool]:
     """Pick the rule (see the module docstring). Returns (chosen row, all rows ranked, feasible?).
 
     Without a feasible rule, the chosen row is the one with the highest RR among those within the
@@ -264,15 +300,20 @@ def choose_rule(records: Sequence[dict], max_false_success: float = DEFAULT_MAX_
 
 
 def format_table(rows: Sequence[dict], title: str = "") -> str:
-    head = f"{'rule':<40} {'RR %':>6} {'RR base':>7} {'loss':>6} {'FS mism %':>9} {'FS wrong %':>10} {'wrong/succ %':>12}"
+    head = (
+        f"{'rule':<40} {'RR %':>6} {'RR base':>7} {'loss':>6} {'FS mism %':>9} {'FS wrong %':>10} {'wrong/succ %':>12}"
+    )
     lines = ([title] if title else []) + [head, "-" * len(head)]
     for r in rows:
+
         def pct(v):
             return "   n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:6.1f}"
 
-        lines.append(f"{r['label']:<40} {pct(r['rr'])} {pct(r['rr_base']):>7} {pct(r['rr_loss'])} "
-                     f"{pct(r['false_success_mismatched']):>9} {pct(r['false_success_wrong_poses']):>10} "
-                     f"{pct(r['wrong_among_successes']):>12}")
+        lines.append(
+            f"{r['label']:<40} {pct(r['rr'])} {pct(r['rr_base']):>7} {pct(r['rr_loss'])} "
+            f"{pct(r['false_success_mismatched']):>9} {pct(r['false_success_wrong_poses']):>10} "
+            f"{pct(r['wrong_among_successes']):>12}"
+        )
     return "\n".join(lines)
 
 
@@ -281,6 +322,35 @@ def write_model(src, dst, rule: Rule) -> Path:
     from m23d.export.metadata import copy_with_matching
 
     return copy_with_matching(src, dst, asdict(rule))
+
+
+def check_checkpoint_matches(ckpt, model) -> None:
+    """Refuse (ConfigError) a checkpoint that does not describe ``model``'s network: the configs apart from
+    the matching settings, and the neighbour limits, must be the same."""
+    import dataclasses
+
+    from m23d.models.checkpoint import load_checkpoint
+    from m23d_infer.config import MatchingConfig
+    from m23d_infer.errors import ConfigError
+    from m23d_infer.graph import read_model_info
+
+    info, c = read_model_info(model), load_checkpoint(ckpt)
+    a, b = (dataclasses.replace(x, matching=MatchingConfig()) for x in (info.config, c.config))
+    if a != b or tuple(info.neighbor_limits) != tuple(c.neighbor_limits):
+        raise ConfigError(
+            f"{ckpt} is not the checkpoint of {model} (its config {c.config.name!r} or neighbour "
+            f"limits {tuple(c.neighbor_limits)} differ from the model's {info.config.name!r} / "
+            f"{tuple(info.neighbor_limits)})"
+        )
+
+
+def write_checkpoint(ckpt, rule: Rule, calibration: dict | None = None) -> Path:
+    """Store the rule in a checkpoint's provenance (``acceptance_rule``), in place and atomically;
+    ``m23d export`` then gives its models this rule."""
+    from m23d.export.metadata import ACCEPTANCE_RULE_KEY
+    from m23d.models.checkpoint import update_provenance
+
+    return update_provenance(ckpt, {ACCEPTANCE_RULE_KEY: {**asdict(rule), "calibration": dict(calibration or {})}})
 
 
 # --------------------------------------------------------------------------- command line
@@ -310,6 +380,13 @@ def main(argv=None) -> int:
     ap.add_argument("--max-rr-loss", type=float, default=DEFAULT_MAX_RR_LOSS)
     ap.add_argument("--top", type=int, default=12, help="rows of the rule table to print")
     ap.add_argument("--write-model", type=Path, help="write a copy of --model with the chosen thresholds")
+    ap.add_argument(
+        "--write-checkpoint",
+        type=Path,
+        metavar="CKPT",
+        help="store the chosen thresholds in the checkpoint --model was exported from (in place), "
+        "so `m23d export CKPT` reproduces them",
+    )
     args = ap.parse_args(argv)
     if args.write_model is not None:
         if args.model is None:
@@ -317,6 +394,18 @@ def main(argv=None) -> int:
         from m23d.export.metadata import check_output_path
 
         check_output_path(args.write_model, args.model)  # before the run, not after it
+    if args.write_checkpoint is not None:
+        if args.model is None:
+            ap.error("--write-checkpoint needs --model (the model exported from it)")
+        from m23d_infer.dataset import check_writable
+        from m23d_infer.errors import M23DError
+
+        try:  # before the run, not after it
+            check_checkpoint_matches(args.write_checkpoint, args.model)
+            check_writable(args.write_checkpoint)
+        except M23DError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     if args.records is not None:
         from m23d_infer.dataset import check_writable
 
@@ -336,8 +425,9 @@ def main(argv=None) -> int:
                 continue
             entries = subsample(read_metadata(path), args.every, args.limit or None)
             print(f"{split}: {len(entries)} pairs from {path}", flush=True)
-            records += collect(entries, metadata_root(path), registrar, split, args.mismatched_per_pair,
-                               args.use_depth, seed=args.seed)
+            records += collect(
+                entries, metadata_root(path), registrar, split, args.mismatched_per_pair, args.use_depth, seed=args.seed
+            )
         if args.records:
             args.records.write_text(json.dumps(records, indent=1))
             print(f"records written to {args.records}")
@@ -353,25 +443,58 @@ def main(argv=None) -> int:
         grid = read_model_info(args.model).config.matching.coverage_grid
     chosen, ranked, feasible = choose_rule(val, args.max_false_success, args.max_rr_loss, coverage_grid=grid)
     current = _current_rule(args.model)
-    shown = ([evaluate_rule(val, None)] + ([evaluate_rule(val, current)] if current else []) + [chosen]
-             + [r for r in ranked[: args.top] if r is not chosen])
-    print(format_table(shown, f"val ({len(val)} records): no rule, {'current rule, ' if current else ''}"
-                              f"chosen, then the best {args.top} candidates"))
+    shown = (
+        [evaluate_rule(val, None)]
+        + ([evaluate_rule(val, current)] if current else [])
+        + [chosen]
+        + [r for r in ranked[: args.top] if r is not chosen]
+    )
+    print(
+        format_table(
+            shown,
+            f"val ({len(val)} records): no rule, {'current rule, ' if current else ''}"
+            f"chosen, then the best {args.top} candidates",
+        )
+    )
     rule = Rule(**chosen["rule"])
-    bounds = f"FS mismatched <= {100 * args.max_false_success:g} % and RR loss <= {100 * args.max_rr_loss:g} points on val"
+    bounds = (
+        f"FS mismatched <= {100 * args.max_false_success:g} % and RR loss <= {100 * args.max_rr_loss:g} points on val"
+    )
     if feasible:
         print(f"\nchosen: {rule.label()}  (meets {bounds})")
     else:
-        print(f"\nchosen: {rule.label()}  (NO RULE MEETS {bounds}; this one has FS mismatched "
-              f"{100 * chosen['false_success_mismatched']:.1f} % and loses {100 * chosen['rr_loss']:.1f} points of RR)")
+        print(
+            f"\nchosen: {rule.label()}  (NO RULE MEETS {bounds}; this one has FS mismatched "
+            f"{100 * chosen['false_success_mismatched']:.1f} % and loses {100 * chosen['rr_loss']:.1f} points of RR)"
+        )
     if test:
         rows = [evaluate_rule(test, None)] + ([evaluate_rule(test, current)] if current else [])
         rows.append(evaluate_rule(test, rule))
         print(format_table(rows, f"\ntest ({len(test)} records): no rule, {'current, ' if current else ''}chosen"))
-    print(f"\nMatchingConfig(min_inliers={rule.min_inliers}, min_inlier_ratio={rule.min_inlier_ratio:g}, "
-          f"min_inlier_coverage={rule.min_inlier_coverage:g})")
+    print(
+        f"\nMatchingConfig(min_inliers={rule.min_inliers}, min_inlier_ratio={rule.min_inlier_ratio:g}, "
+        f"min_inlier_coverage={rule.min_inlier_coverage:g})"
+    )
     if args.write_model:
         print(f"written {write_model(args.model, args.write_model, rule)}")
+    if args.write_checkpoint:
+        import time
+
+        calibration = {
+            "by": "bench/calibrate_acceptance.py",
+            "model": str(args.model),
+            "val": str(args.val or args.from_records),
+            "val_records": len(val),
+            "feasible": bool(feasible),
+            "max_false_success": args.max_false_success,
+            "max_rr_loss": args.max_rr_loss,
+            "val_rr": chosen["rr"],
+            "val_rr_loss": chosen["rr_loss"],
+            "val_false_success_mismatched": chosen["false_success_mismatched"],
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        write_checkpoint(args.write_checkpoint, rule, calibration)
+        print(f"stored {rule.label()} in {args.write_checkpoint} (provenance 'acceptance_rule')")
     return 0 if feasible else 1
 
 

@@ -10,6 +10,7 @@ cx = 319.5, cy = 239.5; depth 5000 units per metre), voxelised at the model's vo
 moved by T_rand (rotation up to --max-angle degrees about a random axis, translation up to
 --max-shift metres); the ground truth T_cam_from_cloud is T_rand^-1.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -69,10 +70,13 @@ def main(argv=None) -> None:
         cloud = (cam_points @ T_rand[:3, :3].T + T_rand[:3, 3]).astype(np.float32)
         T_gt = np.linalg.inv(T_rand)
         reg = registrar.register(image, cloud, K_TUM)
-        m = pair_metrics(reg.pixels, reg.points, reg.T_cam_from_cloud if reg.pose_found else None, T_gt, cloud,
-                         depth, K_TUM)
-        print(f"{i:9d} | {str(reg.success):7s} | {reg.num_correspondences:4d} | {reg.num_inliers:7d} | "
-              f"{m.inlier_ratio:5.3f} | {m.rmse:8.3f} | {m.rre_deg:9.2f} | {m.rte_m:7.3f} | {reg.reason}")
+        m = pair_metrics(
+            reg.pixels, reg.points, reg.T_cam_from_cloud if reg.pose_found else None, T_gt, cloud, depth, K_TUM
+        )
+        print(
+            f"{i:9d} | {str(reg.success):7s} | {reg.num_correspondences:4d} | {reg.num_inliers:7d} | "
+            f"{m.inlier_ratio:5.3f} | {m.rmse:8.3f} | {m.rre_deg:9.2f} | {m.rte_m:7.3f} | {reg.reason}"
+        )
 
 
 if __name__ == "__main__":

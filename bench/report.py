@@ -1,4 +1,5 @@
 """Shared output of the benchmark scripts: the JSON + table ending of a run, and the runtime's table writers."""
+
 from __future__ import annotations
 
 import json

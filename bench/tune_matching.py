@@ -8,6 +8,7 @@ they are computed once per pair (first pass) and re-used for every combination o
 values (the full grid). Each combination is scored with the published metrics
 (``m23d_infer.evaluate``) and the table is sorted by RR, then IR. Tune on val, report on test.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,13 +55,28 @@ def run(args) -> dict:
         reg.config = base.with_matching(**setting)
         t0 = time.perf_counter()
         report = evaluate(args.val, reg, every=args.every, limit=args.limit, progress=(i == 0))
-        rows.append({"setting": setting, "mean": report.mean.to_dict(), "seconds": time.perf_counter() - t0,
-                     "correspondences": sum(p.num_correspondences for p in report.pairs) / max(len(report.pairs), 1)})
-        print(f"[tune] {i + 1}/{len(combos)} {setting}: RR {100 * report.mean.rr:.1f} IR {100 * report.mean.ir:.1f}",
-              file=sys.stderr, flush=True)
+        rows.append(
+            {
+                "setting": setting,
+                "mean": report.mean.to_dict(),
+                "seconds": time.perf_counter() - t0,
+                "correspondences": sum(p.num_correspondences for p in report.pairs) / max(len(report.pairs), 1),
+            }
+        )
+        print(
+            f"[tune] {i + 1}/{len(combos)} {setting}: RR {100 * report.mean.rr:.1f} IR {100 * report.mean.ir:.1f}",
+            file=sys.stderr,
+            flush=True,
+        )
     rows.sort(key=lambda r: (-r["mean"]["rr"], -r["mean"]["ir"]))
-    return {"model": str(args.model), "val": str(args.val), "every": args.every, "limit": args.limit,
-            "model_matching": dataclasses.asdict(base.matching), "results": rows}
+    return {
+        "model": str(args.model),
+        "val": str(args.val),
+        "every": args.every,
+        "limit": args.limit,
+        "model_matching": dataclasses.asdict(base.matching),
+        "results": rows,
+    }
 
 
 def format_table(results: dict) -> str:
@@ -69,9 +85,17 @@ def format_table(results: dict) -> str:
     body = []
     for r in results["results"]:
         m = r["mean"]
-        body.append([str(r["setting"][n]) for n in names] + [
-            f"{r['correspondences']:.0f}", f"{100 * m['ir']:.1f}", f"{100 * m['fmr']:.1f}", f"{100 * m['rr']:.1f}",
-            f"{m['rre_deg']:.2f}", f"{m['rte_m']:.3f}"])
+        body.append(
+            [str(r["setting"][n]) for n in names]
+            + [
+                f"{r['correspondences']:.0f}",
+                f"{100 * m['ir']:.1f}",
+                f"{100 * m['fmr']:.1f}",
+                f"{100 * m['rr']:.1f}",
+                f"{m['rre_deg']:.2f}",
+                f"{m['rte_m']:.3f}",
+            ]
+        )
     return text_table(head, body)
 
 

@@ -1,4 +1,5 @@
 """The `m23d` command line: register, info, export, quantize, train, eval, data, bench."""
+
 from __future__ import annotations
 
 import json
@@ -9,7 +10,55 @@ import typer
 
 from m23d.cli.common import fail, user_errors
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Register camera images to point clouds (M23D).")
+# rich_markup_mode=None: click's plain help, which wraps the help texts and never cuts an option name short at
+# 80 columns (typer's rich tables do, e.g. `--rl-warmup-epo…`); tests/test_cli_defaults.py checks every command.
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    help="Register camera images to point clouds (M23D).",
+)
+
+#: What the picture of `m23d register --overlay` shows (m23d_infer.overlay.draw_overlay).
+OVERLAY_HELP = (
+    "Also write a picture of the result here (.png/.jpg): the image, dimmed; the cloud projected with the "
+    "estimated pose, coloured by depth (red near, through yellow and green, to blue far); the inlier matches as "
+    "green dots; at the top left, success or the failure reason and inliers/correspondences. Without a pose: "
+    "the dimmed image and the reason only."
+)
+
+
+#: What `m23d register --init-pose` does with the prior (m23d_infer.prior).
+INIT_POSE_HELP = (
+    "A pose prior: a 4x4 T_cam_from_cloud guess as text (x_cam = R p + t, like the output's). The cloud is "
+    "cropped to the prior's view (a room- or building-scale map in any frame becomes the part the camera sees) "
+    "and the result says how far it moved from the prior. A camera pose in the cloud (cloud-from-camera, e.g. "
+    "a 7-Scenes pose.txt) must be inverted first."
+)
+
+
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("m23d")
+    except PackageNotFoundError:
+        return "unknown (not installed; pip install -e .)"
+
+
+def _print_version(show: bool) -> None:
+    if show:
+        typer.echo(f"m23d {_package_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_print_version, is_eager=True, help="Print the m23d version and exit."
+    ),
+) -> None:
+    pass
 
 
 def _parse_distortion(text: Optional[str]):
@@ -30,10 +79,12 @@ def _check_overlay_path(path: Path) -> None:
     import cv2
 
     if not cv2.haveImageWriter(str(path)):
-        raise fail(f"--overlay {path}: OpenCV cannot write a picture with the extension {path.suffix!r}; use .png or .jpg")
+        raise fail(
+            f"--overlay {path}: OpenCV cannot write a picture with the extension {path.suffix!r}; use .png or .jpg"
+        )
 
 
-@app.command()
+@app.command(short_help="Estimate the camera pose of an image in a cloud.")
 @user_errors
 def register(
     image: Path = typer.Argument(..., help="Image file (png/jpg)."),
@@ -42,18 +93,31 @@ def register(
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="m23d ONNX model (default: the bundled one)."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Optional depth PNG of the image."),
     depth_scale: float = typer.Option(1000.0, "--depth-scale", help="Depth units per metre (1000 = mm)."),
-    distortion: Optional[str] = typer.Option(None, "--distortion", help="OpenCV distortion coefficients 'k1,k2,p1,p2[,k3]'."),
+    distortion: Optional[str] = typer.Option(
+        None, "--distortion", help="OpenCV distortion coefficients 'k1,k2,p1,p2[,k3]'."
+    ),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the JSON result here."),
-    overlay: Optional[Path] = typer.Option(None, "--overlay", help="Write a picture of the reprojected cloud here."),
+    overlay: Optional[Path] = typer.Option(None, "--overlay", help=OVERLAY_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", help="ONNX Runtime intra-op threads."),
     seed: int = typer.Option(0, "--seed", help="RANSAC seed."),
+    init_pose: Optional[Path] = typer.Option(None, "--init-pose", help=INIT_POSE_HELP),
+    prior_margin_deg: Optional[float] = typer.Option(
+        None,
+        "--prior-margin-deg",
+        help="With --init-pose: widen its view by this many degrees past each image edge (default: the model's).",
+    ),
+    prior_max_range: Optional[float] = typer.Option(
+        None,
+        "--prior-max-range",
+        help="With --init-pose: keep the points up to this many metres from its camera (default: the model's).",
+    ),
 ) -> None:
     """Estimate the camera pose T_cam_from_cloud of IMAGE in the frame of CLOUD; prints JSON."""
+    import warnings
+
     from m23d_infer import Registrar
     from m23d_infer.errors import IntrinsicsError
-    from m23d_infer.io.readers import read_camera, read_cloud, read_depth, read_image
-
-    import warnings
+    from m23d_infer.io.readers import read_camera, read_cloud, read_depth, read_image, read_pose
 
     dist = _parse_distortion(distortion)
     if overlay is not None:
@@ -67,10 +131,19 @@ def register(
             f"{img.shape[1]}x{img.shape[0]}; pass the intrinsics of this image's camera at this size"
         )
     dep = read_depth(depth, depth_scale) if depth is not None else None
+    prior_settings = {
+        k: v for k, v in (("prior_margin_deg", prior_margin_deg), ("prior_max_range", prior_max_range)) if v is not None
+    }
+    if prior_settings and init_pose is None:
+        flag = "--" + next(iter(prior_settings)).replace("_", "-")
+        raise fail(f"{flag} crops the cloud around a pose prior: add --init-pose")
+    T_init = read_pose(init_pose) if init_pose is not None else None
     registrar = Registrar(model=model, num_threads=threads, seed=seed)
+    if prior_settings:
+        registrar.config = registrar.config.with_matching(**prior_settings)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
-        result = registrar.register(img, pts, K, depth=dep, dist=dist)
+        result = registrar.register(img, pts, K, depth=dep, dist=dist, T_init=T_init)
     for w in caught:  # one line each on stderr (e.g. dropped NaN points), not Python's two-line format
         typer.echo(f"warning: {w.message}", err=True)
     text = json.dumps(result.to_dict(), indent=2)
@@ -93,13 +166,27 @@ def register(
         raise typer.Exit(code=1)
 
 
-@app.command()
+@app.command(short_help="Summarise an m23d ONNX model (default: the bundled one).")
 @user_errors
-def info(model: Path = typer.Argument(..., help="m23d ONNX model.")) -> None:
-    """Print an m23d ONNX model's metadata (config, neighbour limits, provenance) as JSON."""
-    from m23d_infer.graph import read_model_info
+def info(
+    model: Optional[Path] = typer.Argument(
+        None, help="m23d ONNX model (default: the bundled one).", show_default=False
+    ),
+    as_json: bool = typer.Option(
+        False, "--json", help="Print the full metadata (config, neighbour limits, provenance) as JSON."
+    ),
+) -> None:
+    """Summarise an m23d ONNX model: preset, input size, training, acceptance rule, file size."""
+    from m23d_infer.graph import DEFAULT_MODEL_PATH, read_model_info
 
+    if model is None:
+        if not DEFAULT_MODEL_PATH.is_file():
+            raise fail(f"no bundled model at {DEFAULT_MODEL_PATH}; name a model: m23d info MODEL.onnx")
+        model = DEFAULT_MODEL_PATH
     meta = read_model_info(model)
+    if not as_json:
+        typer.echo(_summary(meta, model))
+        return
     typer.echo(
         json.dumps(
             {
@@ -115,6 +202,77 @@ def info(model: Path = typer.Argument(..., help="m23d ONNX model.")) -> None:
     )
 
 
+def _rule_source(meta) -> str:
+    """Where a model's acceptance rule comes from, in words."""
+    from m23d.export.metadata import ACCEPTANCE_RULE_KEY, RULE_FIELDS
+    from m23d_infer.config import PRESETS
+
+    prov, cfg = meta.provenance, meta.config
+    overridden = [f for f in RULE_FIELDS if f in prov.get("matching_overrides", {})]
+    if overridden:
+        return "calibrated or --set after training (provenance: matching_overrides)"
+    if isinstance(prov.get(ACCEPTANCE_RULE_KEY), dict):
+        by = prov[ACCEPTANCE_RULE_KEY].get("calibration", {}).get("by", "the calibration")
+        return f"calibrated, carried by the checkpoint ({by})"
+    preset = PRESETS.get(cfg.name)
+    if preset is not None and all(getattr(preset().matching, f) == getattr(cfg.matching, f) for f in RULE_FIELDS):
+        return f"the {cfg.name!r} preset's defaults, not calibrated"
+    return "from the model's config"
+
+
+def _summary(meta, path: Path) -> str:
+    """A few lines a person reads: what the model is, what it was trained on, when it accepts a pose."""
+    from m23d.export.metadata import describe_rule
+
+    cfg, prov = meta.config, meta.provenance
+    h, w = cfg.image_size()
+    rows = [("model", f"{path} ({path.stat().st_size / 2**20:.1f} MiB)")]
+    precision = meta.metadata.get("m23d_precision")
+    rows.append(
+        ("preset", f"{cfg.name} (m23d format {meta.format_version}{', ' + precision if precision else ', fp32'})")
+    )
+    rows.append(
+        (
+            "input",
+            f"image {h}x{w} (resized to it), cloud voxel {cfg.points.voxel_sizes()[0]:g} m, "
+            f"{cfg.points.num_stages} stages",
+        )
+    )
+    data = prov.get("train_data", prov.get("training_data"))
+    steps = prov.get("total_steps", prov.get("steps"))
+    trained = [str(data) if data else "unknown data"]
+    if steps is not None:
+        trained.append(f"{int(steps):,} steps")
+    if prov.get("mask_strategy"):
+        trained.append(f"masks {prov['mask_strategy']}")
+    rows.append(("training", ", ".join(trained)))
+    val = prov.get("validation")
+    if isinstance(val, dict) and "RR" in val:
+        pairs = f" on {int(val['pairs'])} val pairs" if "pairs" in val else ""
+        rows.append(("validation", f"RR {100 * float(val['RR']):.1f} %{pairs} at step {val.get('step', '?')}"))
+    rows.append(("acceptance", f"{describe_rule(cfg.matching)}"))
+    rows.append(("", _rule_source(meta)))
+    exp = prov.get("export")
+    if isinstance(exp, dict):
+        rows.append(
+            (
+                "exported",
+                ", ".join(
+                    str(v)
+                    for v in (
+                        exp.get("exporter"),
+                        exp.get("opset") and f"opset {exp['opset']}",
+                        exp.get("torch") and f"torch {exp['torch']}",
+                        exp.get("date"),
+                    )
+                    if v
+                ),
+            )
+        )
+    rows.append(("more", "m23d info --json"))
+    return "\n".join(f"{k:<11} {v}" for k, v in rows)
+
+
 def _write_text(path: Path, text: str) -> None:
     try:
         path.write_text(text)
@@ -124,18 +282,27 @@ def _write_text(path: Path, text: str) -> None:
 
 def _register_area_commands() -> None:
     """Commands of the other areas, each defined in its own module (torch is imported inside them)."""
+    from m23d.cli.batch_cmd import register_batch_command
     from m23d.cli.bench_cmd import bench
     from m23d.cli.data_cmds import data_app
     from m23d.cli.eval_cmd import eval_command
     from m23d.cli.export_cmd import export, quantize
     from m23d.cli.train_cmd import train
 
-    app.command(name="export")(export)
-    app.command(name="quantize")(quantize)
-    app.command(name="train")(train)
-    app.command(name="eval")(eval_command)
-    app.command(name="bench")(bench)
-    app.add_typer(data_app, name="data", help="Synthetic data, pair preparation, the synth-v1 benchmark.")
+    app.command(name="export", short_help="Export a checkpoint to a verified ONNX model.")(export)
+    app.command(name="quantize", short_help="Write an int8 copy of an ONNX model.")(quantize)
+    app.command(name="train", short_help="Train the matcher.")(train)
+    app.command(name="eval", short_help="IR / FMR / RR / RRE / RTE of a model over a split.")(eval_command)
+    app.command(name="bench", short_help="Benchmark every runtime stage.")(bench)
+    app.command(name="register-batch", short_help="Register many pairs (resumable; on Ray with --workers).")(
+        register_batch_command
+    )
+    app.add_typer(
+        data_app,
+        name="data",
+        help="Synthetic data, pair preparation, the synth-v1 benchmark.",
+        short_help="Synthetic data, pairs, the synth-v1 benchmark.",
+    )
 
 
 _register_area_commands()

@@ -1,4 +1,5 @@
 """`m23d bench`: the runtime benchmark (per-stage timings, ORT vs eager, FLOPs, ceiling, memory)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,17 +7,33 @@ from typing import List, Optional
 
 import typer
 
+from m23d.cli.choices import BenchMode, Preset, Spin, value
 from m23d.cli.common import user_errors
 
 
 @user_errors
 def bench(
-    configs: List[str] = typer.Option(["small", "paper"], "--config", help="Presets (random weights)."),
+    mode: BenchMode = typer.Option(
+        BenchMode.both, "--mode", help="real: one real input through the trained model; sweep: random weights."
+    ),
+    image: Optional[Path] = typer.Option(None, "--image", help="Real mode: the image (with --cloud, --intrinsics)."),
+    cloud: Optional[Path] = typer.Option(None, "--cloud", help="Real mode: the cloud (m)."),
+    intrinsics: Optional[Path] = typer.Option(None, "--intrinsics", help="Real mode: K of the image."),
+    frame: Optional[Path] = typer.Option(
+        None, "--frame", help="Real mode: an RGB-D folder (default: the real TUM frame, else the sample)."
+    ),
+    real_points: int = typer.Option(20000, "--real-points", help="Real mode: depth pixels in a frame's cloud."),
+    compare_reference: bool = typer.Option(
+        False, "--compare-reference", help="Real mode: also time the reference postprocess."
+    ),
+    configs: List[Preset] = typer.Option(
+        [Preset("small"), Preset("paper")], "--config", help="Presets (random weights); repeatable."
+    ),
     sizes: List[str] = typer.Option(["240x320", "480x640"], "--size", help="Image sizes HxW."),
     points: List[int] = typer.Option([20000, 50000], "--points", help="Stage-0 point counts."),
     threads: List[int] = typer.Option([1, 2], "--threads", help="Thread counts."),
     runs: int = typer.Option(10, "--runs", help="Timed runs per case (after warm-up)."),
-    spin: List[str] = typer.Option(["on"], "--spin", help="ONNX Runtime thread spinning: off | on (both: compare)."),
+    spin: List[Spin] = typer.Option([Spin.on], "--spin", help="ONNX Runtime thread spinning (both: compare)."),
     model: Optional[Path] = typer.Option(None, "--model", help="Benchmark this ONNX model instead."),
     no_eager: bool = typer.Option(False, "--no-eager", help="Skip the PyTorch eager comparison."),
     out: Path = typer.Option(Path("bench_results.json"), "--out", help="JSON results."),
@@ -24,8 +41,31 @@ def bench(
     """Benchmark every runtime stage; prints a table and writes JSON."""
     from m23d.bench import runtime as bench_runtime
 
-    argv = ["--configs", *configs, "--sizes", *sizes, "--points", *map(str, points), "--threads", *map(str, threads),
-            "--runs", str(runs), "--out", str(out), "--spin", *spin]
+    argv = [
+        "--mode",
+        value(mode),
+        "--real-points",
+        str(real_points),
+        "--configs",
+        *map(value, configs),
+        "--sizes",
+        *sizes,
+        "--points",
+        *map(str, points),
+        "--threads",
+        *map(str, threads),
+        "--runs",
+        str(runs),
+        "--out",
+        str(out),
+        "--spin",
+        *map(value, spin),
+    ]
+    for flag, path in (("--image", image), ("--cloud", cloud), ("--intrinsics", intrinsics), ("--frame", frame)):
+        if path is not None:
+            argv += [flag, str(path)]
+    if compare_reference:
+        argv.append("--compare-reference")
     if model is not None:
         argv += ["--model", str(model)]
     if no_eager:

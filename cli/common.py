@@ -1,4 +1,5 @@
 """Shared CLI plumbing: one-line errors with exit code 2 for the library's own errors."""
+
 from __future__ import annotations
 
 import functools
@@ -17,6 +18,12 @@ def fail(message: str) -> "typer.Exit":
     return typer.Exit(code=USER_ERROR_EXIT)
 
 
+def refuse_existing(path, force: bool) -> None:
+    """Stop with a user error when ``path`` is a file already there and ``--force`` was not given."""
+    if not force and (path.is_file() or path.is_symlink()):
+        raise fail(f"{path} exists; pass --force to replace it, or pick another file with -o")
+
+
 def user_errors(fn):
     """Turn M23DError, a file-system OSError and a missing optional dependency into a one-line message + exit 2."""
 
@@ -28,7 +35,9 @@ def user_errors(fn):
             raise fail(str(exc)) from None
         except ModuleNotFoundError as exc:
             if exc.name in ("torch", "onnx", "skimage"):
-                raise fail(f"this command needs {exc.name}: pip install 'm23d[train]' (after `pip install torch==2.13.0`)") from None
+                raise fail(
+                    f"this command needs {exc.name}: pip install 'm23d[train]' (after `pip install torch==2.13.0`)"
+                ) from None
             raise
         except OSError as exc:  # a file system refusal (permission, a folder where a file goes, disk full)
             where = f"{exc.filename}: " if exc.filename else ""

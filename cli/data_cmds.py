@@ -1,4 +1,5 @@
 """`m23d data ...`: synthetic scenes, pair preparation, the synth-v1 benchmark, the bundled sample."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,10 +7,15 @@ from typing import Optional
 
 import typer
 
+from m23d.cli.choices import Recipe, value
 from m23d.cli.common import fail, user_errors
 
-data_app = typer.Typer(add_completion=False, no_args_is_help=True,
-                       help="Synthetic data, pair preparation (7-Scenes layout -> 2D3D-MATR metadata), the synth-v1 benchmark.")
+data_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    help="Synthetic data, pair preparation (7-Scenes layout -> 2D3D-MATR metadata), the synth-v1 benchmark.",
+)
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -22,18 +28,27 @@ def _parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-@data_app.command("synth")
+@data_app.command("synth", short_help="Render synthetic RGB-D sequences (7-Scenes layout).")
 @user_errors
 def synth(
     out: Path = typer.Argument(..., help="Output folder (7-Scenes raw layout)."),
     scenes: int = typer.Option(1, "--scenes", help="Number of scenes."),
-    frames: Optional[int] = typer.Option(None, "--frames", help="Frames per sequence (30 fps-like spacing; "
-                                         "default: SynthConfig.frames_per_sequence).", show_default=False),
-    sequences: Optional[int] = typer.Option(None, "--sequences", help="Sequences per scene; the last one goes to "
-                                            "TestSplit.txt (default: SynthConfig.sequences).", show_default=False),
+    frames: Optional[int] = typer.Option(
+        None,
+        "--frames",
+        help="Frames per sequence (30 fps-like spacing; default: SynthConfig.frames_per_sequence).",
+        show_default=False,
+    ),
+    sequences: Optional[int] = typer.Option(
+        None,
+        "--sequences",
+        help="Sequences per scene; the last one goes to TestSplit.txt (default: SynthConfig.sequences).",
+        show_default=False,
+    ),
     seed: int = typer.Option(0, "--seed", help="Run seed (same seed, same data)."),
-    size: Optional[str] = typer.Option(None, "--size", help="Image size HEIGHTxWIDTH, e.g. 480x640 (default: "
-                                       "SynthConfig's).", show_default=False),
+    size: Optional[str] = typer.Option(
+        None, "--size", help="Image size HEIGHTxWIDTH, e.g. 480x640 (default: SynthConfig's).", show_default=False
+    ),
     no_shadows: bool = typer.Option(False, "--no-shadows", help="Skip the shadow rays (faster)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace scene folders that already exist."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
@@ -49,22 +64,32 @@ def synth(
         kw["test_sequences"] = 0  # a single sequence is a training one
     cfg = SynthConfig(shadows=not no_shadows, **kw)
     info = synthesize(out, scenes, seed, cfg, progress=not quiet, overwrite=overwrite)
-    typer.echo(f"wrote {len(info['scenes'])} scenes x {cfg.sequences} sequences x {cfg.frames_per_sequence} frames "
-               f"({cfg.height}x{cfg.width}) to {out}")
+    typer.echo(
+        f"wrote {len(info['scenes'])} scenes x {cfg.sequences} sequences x {cfg.frames_per_sequence} frames "
+        f"({cfg.height}x{cfg.width}) to {out}"
+    )
 
 
-@data_app.command("prepare")
+@data_app.command("prepare", short_help="Fuse fragments and pair them with images.")
 @user_errors
 def prepare_cmd(
     raw: Path = typer.Argument(..., help="A 7-Scenes-layout folder (real 7-Scenes or `m23d data synth` output)."),
     out: Path = typer.Argument(..., help="Output data root (metadata/*.pkl, fragments, paired images)."),
     frames_per_fragment: Optional[int] = typer.Option(
-        None, "--frames-per-fragment", help="Depth frames fused per fragment (default: PrepareConfig's).", show_default=False),
+        None,
+        "--frames-per-fragment",
+        help="Depth frames fused per fragment (default: PrepareConfig's).",
+        show_default=False,
+    ),
     min_overlap: Optional[float] = typer.Option(
-        None, "--min-overlap", help="Keep pairs with at least this overlap (default: PrepareConfig's; 7-Scenes: 0.5).",
-        show_default=False),
+        None,
+        "--min-overlap",
+        help="Keep pairs with at least this overlap (default: PrepareConfig's; 7-Scenes: 0.5).",
+        show_default=False,
+    ),
     voxel: Optional[float] = typer.Option(
-        None, "--voxel", help="Fragment voxel size (m; default: the matcher's stage-0 voxel).", show_default=False),
+        None, "--voxel", help="Fragment voxel size (m; default: the matcher's stage-0 voxel).", show_default=False
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Fuse fragments, pick image-fragment pairs by overlap, write 2D3D-MATR metadata per split."""
@@ -77,19 +102,25 @@ def prepare_cmd(
     typer.echo(f"metadata in {out / 'metadata'}; report in {out / 'metadata' / 'prepare-report.json'}")
 
 
-@data_app.command("synth-v1")
+@data_app.command("synth-v1", short_help="Rebuild the synth-v1 benchmark (or a wider recipe).")
 @user_errors
 def synth_v1(
     out: Path = typer.Argument(..., help="Output folder of the benchmark."),
-    recipe: str = typer.Option("synth-v1", "--recipe",
-                               help="Train/val/test scenes (the wider recipes keep synth-v1's val/test): synth-v1 (40/5/10) "
-                                    "| synth-v1w (120/5/10) | synth-v1x (240/5/10) | synth-v1y (360/5/10) "
-                                    "| synth-v1z (480/5/10) | synth-v1-600 (600/5/10) | synth-v1-720 (720/5/10)."),
-    reuse: Optional[Path] = typer.Option(None, "--reuse",
-                                         help="A complete build (e.g. synth-v1) whose scenes this recipe shares: linked, not rendered."),
+    recipe: Recipe = typer.Option(
+        Recipe.synth_v1,
+        "--recipe",
+        metavar="RECIPE",
+        help="Train/val/test scenes (the wider recipes keep synth-v1's val/test): synth-v1 "
+        "(40/5/10) | synth-v1w (120/5/10) | synth-v1x (240/5/10) | synth-v1y (360/5/10) "
+        "| synth-v1z (480/5/10) | synth-v1-600 (600/5/10) | synth-v1-720 (720/5/10).",
+    ),
+    reuse: Optional[Path] = typer.Option(
+        None, "--reuse", help="A complete build (e.g. synth-v1) whose scenes this recipe shares: linked, not rendered."
+    ),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Keep the raw rendered frames (OUT/raw)."),
-    max_scenes_per_split: Optional[int] = typer.Option(None, "--max-scenes-per-split",
-                                                       help="Partial build for timing (not the benchmark)."),
+    max_scenes_per_split: Optional[int] = typer.Option(
+        None, "--max-scenes-per-split", help="Partial build for timing (not the benchmark)."
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Rebuild into a folder that holds a build."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -97,16 +128,84 @@ def synth_v1(
     from m23d.data.benchmark import RECIPES, build_benchmark
     from m23d_infer.errors import ConfigError
 
+    recipe = value(recipe)
     if recipe not in RECIPES:
         raise ConfigError(f"unknown recipe {recipe!r}; choose one of {sorted(RECIPES)}")
-    info = build_benchmark(out, RECIPES[recipe], keep_raw=keep_raw, progress=not quiet,
-                           max_scenes_per_split=max_scenes_per_split, overwrite=overwrite, reuse=reuse)
+    info = build_benchmark(
+        out,
+        RECIPES[recipe],
+        keep_raw=keep_raw,
+        progress=not quiet,
+        max_scenes_per_split=max_scenes_per_split,
+        overwrite=overwrite,
+        reuse=reuse,
+    )
     pairs = ", ".join(f"{k} {v}" for k, v in info["pairs"].items())
-    typer.echo(f"{info['name']}{' (partial)' if info['partial'] else ''}: pairs {pairs}; "
-               f"{info['bytes'] / 1e6:.0f} MB; {info['seconds']['total']:.0f} s")
+    typer.echo(
+        f"{info['name']}{' (partial)' if info['partial'] else ''}: pairs {pairs}; "
+        f"{info['bytes'] / 1e6:.0f} MB; {info['seconds']['total']:.0f} s"
+    )
 
 
-@data_app.command("sample")
+@data_app.command("mix", short_help="Mix prepared datasets (links, no copies).")
+@user_errors
+def mix(
+    out: Path = typer.Argument(..., help="Output folder (metadata/ and one link per source)."),
+    source: list[str] = typer.Option(
+        ..., "--source", help="NAME=FOLDER[:REPEAT], a prepared dataset; REPEAT weighs its training pairs up."
+    ),
+) -> None:
+    """Mix prepared datasets into one: training on synthetic and real pairs at once."""
+    from m23d.data.mix import MixSource, mix_datasets
+
+    counts = mix_datasets(out, [MixSource.parse(s) for s in source])
+    typer.echo(f"wrote {out}/metadata: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+
+
+@data_app.command("real", short_help="Real RGB-D pairs: RedKitchen (train, val_kitchen), TUM fr1/rpy (val).")
+@user_errors
+def real(
+    out: Path = typer.Argument(..., help="Output data root (metadata/{train,val,val_kitchen}.pkl, raw/, fragments)."),
+    shared: Path = typer.Option(
+        Path("../shared/realdata"), "--shared", help="The realdata folder (7scenes-redkitchen/, tum-fr1-rpy/)."
+    ),
+    frames_per_fragment: Optional[int] = typer.Option(
+        None,
+        "--frames-per-fragment",
+        help="Converted frames fused per fragment (default: RealDataConfig's, 25).",
+        show_default=False,
+    ),
+    images_per_fragment: Optional[int] = typer.Option(
+        None, "--images-per-fragment", help="Images per block (default: RealDataConfig's, 5).", show_default=False
+    ),
+    max_frames: Optional[int] = typer.Option(
+        None,
+        "--max-frames",
+        help="Convert only the first N frames of each set (a quick look; not the real data build).",
+        show_default=False,
+    ),
+    no_val_kitchen: bool = typer.Option(
+        False, "--no-val-kitchen", help="All of RedKitchen is train (no held-out tail)."
+    ),
+    drop_raw: bool = typer.Option(False, "--drop-raw", help="Delete OUT/raw (the converted frames) when done."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Rebuild into a folder that holds a build."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Real RGB-D pairs: 7-Scenes RedKitchen (train + a held-out val_kitchen tail) and TUM fr1/rpy (val) -> OUT."""
+    from m23d.data.realdata import RealDataConfig, build_real
+
+    given = {
+        "frames_per_fragment": frames_per_fragment,
+        "images_per_fragment": images_per_fragment,
+        "max_frames": max_frames,
+    }
+    cfg = RealDataConfig(val_kitchen=not no_val_kitchen, **{k: v for k, v in given.items() if v is not None})
+    info = build_real(shared, out, cfg, progress=not quiet, overwrite=overwrite, keep_raw=not drop_raw)
+    pairs = ", ".join(f"{k} {v}" for k, v in info["pairs"].items())
+    typer.echo(f"real: pairs {pairs}; {info['seconds']['total']:.0f} s; record in {out / 'metadata' / 'realdata.json'}")
+
+
+@data_app.command("sample", short_help="Render the bundled sample pair.")
 @user_errors
 def sample(
     out: Path = typer.Argument(Path("examples/synth-sample"), help="Output folder."),
@@ -116,4 +215,6 @@ def sample(
     from m23d.data.make_sample import make_sample
 
     info = make_sample(out, preview)
-    typer.echo(f"wrote {out}: overlap {info['overlap']}, rotation {info['rotation_deg']} deg, {info['cloud_points']} points")
+    typer.echo(
+        f"wrote {out}: overlap {info['overlap']}, rotation {info['rotation_deg']} deg, {info['cloud_points']} points"
+    )

@@ -20,6 +20,7 @@ fragments, the paired colour/depth images, intrinsics), then ``OUT/raw`` is
 deleted unless ``keep_raw``. ``OUT/synth-v1.json`` records the recipe, the
 counts, the build time and the library versions.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -34,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from m23d.data.prepare import PrepareConfig, PrepareReport, prepare, remove_tree
-from m23d.data.synth.writer import GENERATOR_VERSION, SynthConfig, to_jsonable, synthesize
+from m23d.data.synth.writer import GENERATOR_VERSION, SynthConfig, synthesize, to_jsonable
 from m23d_infer.config import small_config
 from m23d_infer.dataset import atomic_write_bytes, read_metadata, write_metadata
 from m23d_infer.errors import DataError
@@ -65,9 +66,15 @@ class BenchmarkRecipe:
 
     def synth_config(self) -> SynthConfig:
         F = self.prepare.frames_per_fragment
-        return SynthConfig(height=self.height, width=self.width, frames_per_sequence=self.frames_per_sequence,
-                           sequences=self.sequences_per_scene, test_sequences=0,
-                           color_every=F, color_offset=self.prepare.offset())
+        return SynthConfig(
+            height=self.height,
+            width=self.width,
+            frames_per_sequence=self.frames_per_sequence,
+            sequences=self.sequences_per_scene,
+            test_sequences=0,
+            color_every=F,
+            color_offset=self.prepare.offset(),
+        )
 
     def sample_seed(self) -> int:
         """A held-out scene seed (no benchmark scene uses it) for ``examples/synth-sample``."""
@@ -128,12 +135,16 @@ def _reusable_scenes(reuse: Path, recipe: BenchmarkRecipe, scenes: list[tuple[st
     if differ:
         raise DataError(f"cannot reuse {reuse}: it was built with other settings ({', '.join(differ)})")
     split_of = {n: sp for sp, names in info["scenes"].items() for n in names}
-    return {name for split, name, seed in scenes
-            if info["scene_seeds"].get(name) == seed and split_of.get(name) == split and (reuse / name).is_dir()}
+    return {
+        name
+        for split, name, seed in scenes
+        if info["scene_seeds"].get(name) == seed and split_of.get(name) == split and (reuse / name).is_dir()
+    }
 
 
 def _copy_scene(src: Path, dst: Path) -> None:
     """Hard-link (else copy) a prepared scene folder."""
+
     def link_or_copy(a, b):
         try:
             os.link(a, b)
@@ -143,9 +154,15 @@ def _copy_scene(src: Path, dst: Path) -> None:
     shutil.copytree(src, dst, copy_function=link_or_copy, dirs_exist_ok=True)
 
 
-def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_raw: bool = False, progress: bool = True,
-                    max_scenes_per_split: int | None = None, overwrite: bool = False,
-                    reuse: str | Path | None = None) -> dict:
+def build_benchmark(
+    out: str | Path,
+    recipe: BenchmarkRecipe = SYNTH_V1,
+    keep_raw: bool = False,
+    progress: bool = True,
+    max_scenes_per_split: int | None = None,
+    overwrite: bool = False,
+    reuse: str | Path | None = None,
+) -> dict:
     """Build the benchmark into ``out``; returns the info written to ``out/<name>.json``.
 
     Args:
@@ -175,11 +192,22 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
     raw = out / "raw"
     t0 = time.perf_counter()
     if to_build:
-        synthesize(raw, len(to_build), recipe.seed, recipe.synth_config(), names=[s[1] for s in to_build],
-                   seeds=[s[2] for s in to_build], progress=progress, overwrite=True)
+        synthesize(
+            raw,
+            len(to_build),
+            recipe.seed,
+            recipe.synth_config(),
+            names=[s[1] for s in to_build],
+            seeds=[s[2] for s in to_build],
+            progress=progress,
+            overwrite=True,
+        )
     t_render = time.perf_counter() - t0
-    report = prepare(raw, out, recipe.prepare, scene_splits={s[1]: s[0] for s in to_build}, progress=progress) \
-        if to_build else PrepareReport(config=dataclasses.asdict(recipe.prepare))
+    report = (
+        prepare(raw, out, recipe.prepare, scene_splits={s[1]: s[0] for s in to_build}, progress=progress)
+        if to_build
+        else PrepareReport(config=dataclasses.asdict(recipe.prepare))
+    )
     if reused:
         _merge_reused(reuse, out, scenes, reused, report)
     t_total = time.perf_counter() - t0
@@ -189,16 +217,23 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
     import open3d
 
     info = {
-        "name": recipe.name, "partial": max_scenes_per_split is not None,
-        "reused_from": str(reuse) if reused else None, "reused_scenes": sorted(reused),
-        "recipe": to_jsonable(dataclasses.asdict(recipe)), "generator_version": GENERATOR_VERSION,
+        "name": recipe.name,
+        "partial": max_scenes_per_split is not None,
+        "reused_from": str(reuse) if reused else None,
+        "reused_scenes": sorted(reused),
+        "recipe": to_jsonable(dataclasses.asdict(recipe)),
+        "generator_version": GENERATOR_VERSION,
         "scenes": {sp: [s[1] for s in scenes if s[0] == sp] for sp in SPLITS},
-        "pairs": report.pairs, "fragments": report.fragments, "images": report.images, "candidates": report.candidates,
+        "pairs": report.pairs,
+        "fragments": report.fragments,
+        "images": report.images,
+        "candidates": report.candidates,
         "overlap_histogram_candidates": report.overlap_histogram_candidates,
         "overlap_histogram_pairs": report.overlap_histogram_pairs,
         "skipped": len(report.skipped),
         "seconds": {"render": round(t_render, 1), "prepare": round(report.seconds, 1), "total": round(t_total, 1)},
-        "bytes": size, "raw_kept": keep_raw,
+        "bytes": size,
+        "raw_kept": keep_raw,
         "versions": {"python": sys.version.split()[0], "numpy": np.__version__, "open3d": open3d.__version__},
         "frames_rendered": len(scenes) * recipe.sequences_per_scene * recipe.frames_per_sequence,
         "scene_seeds": {s[1]: s[2] for s in scenes},
@@ -207,8 +242,9 @@ def build_benchmark(out: str | Path, recipe: BenchmarkRecipe = SYNTH_V1, keep_ra
     return info
 
 
-def _merge_reused(reuse: Path, out: Path, scenes: list[tuple[str, str, int]], reused: set[str],
-                  report: PrepareReport) -> None:
+def _merge_reused(
+    reuse: Path, out: Path, scenes: list[tuple[str, str, int]], reused: set[str], report: PrepareReport
+) -> None:
     """Link the reused scenes into ``out`` and merge their pairs into its metadata, in recipe scene order."""
     order = {name: i for i, (_, name, _) in enumerate(scenes)}
     for name in sorted(reused):
@@ -230,13 +266,23 @@ if __name__ == "__main__":  # python -m m23d.data.benchmark OUT
 
     ap = argparse.ArgumentParser(description="Build the synth-v1 benchmark, or a recipe with a wider train split.")
     ap.add_argument("out")
-    ap.add_argument("--recipe", choices=sorted(RECIPES), default=SYNTH_V1.name,
-                    help=f"train/val/test scenes: {describe_recipes()}")
+    ap.add_argument(
+        "--recipe", choices=sorted(RECIPES), default=SYNTH_V1.name, help=f"train/val/test scenes: {describe_recipes()}"
+    )
     ap.add_argument("--reuse", default=None, help="a complete build whose matching scenes are linked, not rendered")
     ap.add_argument("--keep-raw", action="store_true")
     ap.add_argument("--max-scenes-per-split", type=int, default=None)
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args()
-    print(json.dumps(build_benchmark(a.out, RECIPES[a.recipe], keep_raw=a.keep_raw,
-                                     max_scenes_per_split=a.max_scenes_per_split, overwrite=a.overwrite,
-                                     reuse=a.reuse)["pairs"]))
+    print(
+        json.dumps(
+            build_benchmark(
+                a.out,
+                RECIPES[a.recipe],
+                keep_raw=a.keep_raw,
+                max_scenes_per_split=a.max_scenes_per_split,
+                overwrite=a.overwrite,
+                reuse=a.reuse,
+            )["pairs"]
+        )
+    )

@@ -15,6 +15,7 @@ Files: ``image.png`` (RGB), ``depth.png`` (mm, uint16; optional input),
 ``K.txt`` (3x3), ``gt_pose.txt`` (4x4 T_cam_from_cloud: x_cam = R p + t),
 ``sample.json`` (seed, frames, overlap, how it was made).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -89,19 +90,25 @@ def make_sample(out: str | Path, preview: str | Path | None = None, recipe: Benc
     cfg = dataclasses.replace(cfg, frames_per_sequence=SAMPLE_FRAMES)
     poses = sequence_poses(layout, seed, 0, cfg)
     F = pcfg.frames_per_fragment
-    frames = [renderer.render(T, K, H, W, frame_rng(seed, 0, i), cfg.depth, cfg.colour, color=(i % F == pcfg.offset()))
-              for i, T in enumerate(poses)]
+    frames = [
+        renderer.render(T, K, H, W, frame_rng(seed, 0, i), cfg.depth, cfg.colour, color=(i % F == pcfg.offset()))
+        for i, T in enumerate(poses)
+    ]
     depth_m = [f.depth_mm.astype(np.float64) / DEPTH_SCALE for f in frames]
     best = None
     for b in range(SAMPLE_FRAMES // F):
-        pts = fuse_fragment(depth_m[b * F:(b + 1) * F], list(poses[b * F:(b + 1) * F]), K, pcfg.voxel_size, pcfg.max_depth)
+        pts = fuse_fragment(
+            depth_m[b * F : (b + 1) * F], list(poses[b * F : (b + 1) * F]), K, pcfg.voxel_size, pcfg.max_depth
+        )
         index = FragmentIndex(pts, pcfg.overlap_radius)
         for ib in range(SAMPLE_FRAMES // F):
             if ib == b:
                 continue
             fr = ib * F + pcfg.offset()
             T_frag_from_img = np.linalg.inv(poses[b * F]) @ poses[fr]
-            ov = compute_overlap(backproject_image(depth_m[fr], K, pcfg.max_depth, pcfg.overlap_pixel_stride), T_frag_from_img, index)
+            ov = compute_overlap(
+                backproject_image(depth_m[fr], K, pcfg.max_depth, pcfg.overlap_pixel_stride), T_frag_from_img, index
+            )
             if not OVERLAP_RANGE[0] <= ov <= OVERLAP_RANGE[1]:
                 continue
             rot = rotation_error_deg(T_frag_from_img[:3, :3], np.eye(3))
@@ -117,12 +124,24 @@ def make_sample(out: str | Path, preview: str | Path | None = None, recipe: Benc
     atomic_write_bytes(out / "K.txt", _matrix_text(K))
     atomic_write_bytes(out / "gt_pose.txt", _matrix_text(T_cam_from_cloud))
     info = {
-        "made_by": "python -m m23d.data.make_sample", "benchmark_recipe": recipe.name, "generator_version": GENERATOR_VERSION,
-        "scene_seed": seed, "image_size": [H, W], "fragment_frames": [b * F, b * F + F - 1], "image_frame": fr,
-        "overlap": round(ov, 4), "rotation_deg": round(rot, 2),
-        "translation_m": round(float(np.linalg.norm(T_cam_from_cloud[:3, 3])), 4), "cloud_points": int(len(pts)),
-        "files": {"image.png": "RGB", "depth.png": "depth, mm, uint16, 0 = none", "cloud.ply": "fragment, metres",
-                  "K.txt": "3x3 intrinsics", "gt_pose.txt": "4x4 T_cam_from_cloud (x_cam = R p + t)"},
+        "made_by": "python -m m23d.data.make_sample",
+        "benchmark_recipe": recipe.name,
+        "generator_version": GENERATOR_VERSION,
+        "scene_seed": seed,
+        "image_size": [H, W],
+        "fragment_frames": [b * F, b * F + F - 1],
+        "image_frame": fr,
+        "overlap": round(ov, 4),
+        "rotation_deg": round(rot, 2),
+        "translation_m": round(float(np.linalg.norm(T_cam_from_cloud[:3, 3])), 4),
+        "cloud_points": int(len(pts)),
+        "files": {
+            "image.png": "RGB",
+            "depth.png": "depth, mm, uint16, 0 = none",
+            "cloud.ply": "fragment, metres",
+            "K.txt": "3x3 intrinsics",
+            "gt_pose.txt": "4x4 T_cam_from_cloud (x_cam = R p + t)",
+        },
     }
     atomic_write_bytes(out / "sample.json", (json.dumps(info, indent=1) + "\n").encode())
     if preview is not None:

@@ -3,6 +3,7 @@
 Input (real 7-Scenes, or ``m23d data synth`` output)::
 
     RAW/<scene>/seq-XX/frame-NNNNNN.{color.png,depth.png,pose.txt}   pose = camera-to-world 4x4
+                                                  (colour may be .color.jpg instead; copied as is)
     RAW/<scene>/TrainSplit.txt, TestSplit.txt                        "sequence1" ... lines
     RAW/<scene>/camera-intrinsics.txt (or RAW/camera-intrinsics.txt)  3x3 K (or fx fy cx cy)
 
@@ -20,11 +21,12 @@ block is dropped). A block's frames are back-projected (pixels with
 0 < z <= max_depth), moved into the fragment frame and voxel-downsampled
 (the centroid of each voxel ``floor(p / voxel)``, accumulated frame by frame; the
 same result as the runtime's ``m23d_infer.preprocess.pyramid.voxel_downsample`` on all
-the points, so re-voxelising the fragment at the same voxel leaves it unchanged). **The fragment frame is the camera frame of
-the block's first frame with a valid pose** (x right, y down, z forward, m).
+the points, so re-voxelising the fragment at the same voxel leaves it unchanged). **The fragment frame is the camera
+frame of the block's first frame with a valid pose** (x right, y down, z forward, m).
 
 **Images.** One per block: frame ``b*F + image_offset`` (default F // 2, the
-middle of the block), if its colour, depth and pose are readable.
+middle of the block), if its colour, depth and pose are readable (or several:
+``prepare(..., image_offsets=...)``).
 
 **Overlap** (of image i with fragment f). Let V_i be the pixels (u, v) of image i
 with u and v even (every 2nd pixel in each direction, ``overlap_pixel_stride``) and
@@ -50,6 +52,7 @@ reported, never a crash mid-run; every output file is written under a temporary
 name and renamed, and the metadata pickles last, so an interrupted run never
 leaves a metadata file that refers to missing files.
 """
+
 from __future__ import annotations
 
 import json
@@ -63,7 +66,14 @@ import numpy as np
 
 from m23d_infer.config import MatcherConfig
 from m23d_infer.dataset import (
-    INTRINSICS_FILE, atomic_save_npy, atomic_write_bytes, read_color, read_depth, read_intrinsics, read_pose, write_metadata,
+    INTRINSICS_FILE,
+    atomic_save_npy,
+    atomic_write_bytes,
+    read_color,
+    read_depth,
+    read_intrinsics,
+    read_pose,
+    write_metadata,
 )
 from m23d_infer.errors import DataError, InputFileError
 from m23d_infer.metrics import backproject_pixels
@@ -124,6 +134,13 @@ def _frame_path(seq: RawSequence, frame: int, kind: str) -> Path:
     return seq.path / f"frame-{frame:06d}.{kind}"
 
 
+def _color_kind(seq: RawSequence, frame: int) -> str:
+    """The frame's colour file: ``color.png``, else ``color.jpg`` (real 7-Scenes / TUM copies ship JPEG)."""
+    if not _frame_path(seq, frame, "color.png").is_file() and _frame_path(seq, frame, "color.jpg").is_file():
+        return "color.jpg"
+    return "color.png"
+
+
 def _split_sequences(scene_dir: Path, fname: str) -> list[str]:
     f = scene_dir / fname
     if not f.is_file():
@@ -151,14 +168,20 @@ def scan_raw(raw: str | Path, scene_splits: dict[str, str] | None = None) -> lis
     """
     raw = Path(raw)
     if not raw.is_dir():
-        raise DataError(f"{raw} is not a folder (expected a 7-Scenes layout: {raw}/<scene>/seq-01/frame-000000.pose.txt)")
+        raise DataError(
+            f"{raw} is not a folder (expected a 7-Scenes layout: {raw}/<scene>/seq-01/frame-000000.pose.txt)"
+        )
     scene_dirs = sorted(p for p in raw.iterdir() if p.is_dir() and not p.name.startswith(".") and any(p.glob("seq-*")))
     if not scene_dirs:
-        raise DataError(f"no scene found in {raw}: expected {raw}/<scene>/seq-01/frame-000000.pose.txt (7-Scenes layout)")
+        raise DataError(
+            f"no scene found in {raw}: expected {raw}/<scene>/seq-01/frame-000000.pose.txt (7-Scenes layout)"
+        )
     if scene_splits is not None:
         unknown = sorted(set(scene_splits) - {p.name for p in scene_dirs})
         if unknown:
-            raise DataError(f"scene split names scenes not in {raw}: {unknown[:5]} (expected {raw}/{unknown[0]}/seq-01/...)")
+            raise DataError(
+                f"scene split names scenes not in {raw}: {unknown[:5]} (expected {raw}/{unknown[0]}/seq-01/...)"
+            )
         scene_dirs = [p for p in scene_dirs if p.name in scene_splits]
     scenes = []
     for sd in scene_dirs:
@@ -166,8 +189,10 @@ def scan_raw(raw: str | Path, scene_splits: dict[str, str] | None = None) -> lis
         if not kf.is_file():
             kf = raw / INTRINSICS_FILE
         if not kf.is_file():
-            raise DataError(f"expected {sd / INTRINSICS_FILE} (3x3 K or 'fx fy cx cy'; for real 7-Scenes write "
-                            f"'585 585 320 240' there or in {raw / INTRINSICS_FILE})")
+            raise DataError(
+                f"expected {sd / INTRINSICS_FILE} (3x3 K or 'fx fy cx cy'; for real 7-Scenes write "
+                f"'585 585 320 240' there or in {raw / INTRINSICS_FILE})"
+            )
         try:
             K = read_intrinsics(kf)
         except InputFileError as exc:
@@ -193,8 +218,9 @@ def scan_raw(raw: str | Path, scene_splits: dict[str, str] | None = None) -> lis
 
 
 # --------------------------------------------------------------------------- geometry
-def fuse_fragment(depths: list[np.ndarray], poses: list[np.ndarray], K: np.ndarray, voxel: float,
-                  max_depth: float) -> np.ndarray:
+def fuse_fragment(
+    depths: list[np.ndarray], poses: list[np.ndarray], K: np.ndarray, voxel: float, max_depth: float
+) -> np.ndarray:
     """Fuse depth frames into one voxel-downsampled cloud in the first pose's camera frame.
 
     Args:
@@ -334,10 +360,15 @@ class PrepareReport:
     seconds: float = 0.0
 
     def summary(self) -> str:
-        lines = [f"pairs: " + ", ".join(f"{k} {v}" for k, v in self.pairs.items()),
-                 f"fragments {self.fragments}, images {self.images}, candidates {self.candidates}, {self.seconds:.1f} s"]
+        lines = [
+            "pairs: " + ", ".join(f"{k} {v}" for k, v in self.pairs.items()),
+            f"fragments {self.fragments}, images {self.images}, candidates {self.candidates}, {self.seconds:.1f} s",
+        ]
         if self.skipped:
-            lines.append(f"skipped {len(self.skipped)} frames/blocks, first: {self.skipped[0]['file']} ({self.skipped[0]['reason']})")
+            lines.append(
+                f"skipped {len(self.skipped)} frames/blocks, first: {self.skipped[0]['file']} "
+                f"({self.skipped[0]['reason']})"
+            )
         return "\n".join(lines)
 
 
@@ -357,8 +388,15 @@ def _atomic_copy(src: Path, dst: Path) -> None:
     atomic_write_bytes(dst, src.read_bytes())
 
 
-def prepare(raw: str | Path, out: str | Path, cfg: PrepareConfig = PrepareConfig(), scene_splits: dict[str, str] | None = None,
-            progress: bool = True, copy_images: bool = True) -> PrepareReport:
+def prepare(
+    raw: str | Path,
+    out: str | Path,
+    cfg: PrepareConfig = PrepareConfig(),
+    scene_splits: dict[str, str] | None = None,
+    progress: bool = True,
+    copy_images: bool = True,
+    image_offsets: tuple[int, ...] | None = None,
+) -> PrepareReport:
     """Fuse fragments, select pairs and write the metadata (see the module docstring).
 
     Args:
@@ -370,11 +408,16 @@ def prepare(raw: str | Path, out: str | Path, cfg: PrepareConfig = PrepareConfig
         copy_images: copy the paired images' colour and depth PNGs into ``out`` so that
             it is self-contained (else the metadata's image paths are relative to ``out``
             only when ``out`` is ``raw``).
+        image_offsets: several images per block, at these offsets into the block (default: the one image at
+            ``cfg.offset()``); each image is paired with every fragment as usual.
 
     Returns:
         the :class:`PrepareReport`.
     """
     cfg.check()
+    offsets = {cfg.offset()} if image_offsets is None else {int(o) for o in image_offsets}
+    if not offsets or not all(0 <= o < cfg.frames_per_fragment for o in offsets):
+        raise DataError(f"image offsets must be in [0, {cfg.frames_per_fragment - 1}], got {sorted(offsets)}")
     t0 = time.perf_counter()
     raw, out = Path(raw), Path(out)
     scenes = scan_raw(raw, scene_splits)
@@ -399,7 +442,12 @@ def prepare(raw: str | Path, out: str | Path, cfg: PrepareConfig = PrepareConfig
                     report.scenes[seq.split].append(sc.name)
                 n_blocks = (max(seq.frames) + 1) // F
                 if (max(seq.frames) + 1) % F:
-                    report.skipped.append({"file": str(seq.path), "reason": f"trailing {(max(seq.frames) + 1) % F} frames do not fill a block of {F}"})
+                    report.skipped.append(
+                        {
+                            "file": str(seq.path),
+                            "reason": f"trailing {(max(seq.frames) + 1) % F} frames do not fill a block of {F}",
+                        }
+                    )
                 have = set(seq.frames)
                 fragments: dict[int, tuple[np.ndarray, FragmentIndex, np.ndarray]] = {}
                 images: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
@@ -407,11 +455,18 @@ def prepare(raw: str | Path, out: str | Path, cfg: PrepareConfig = PrepareConfig
                     depths, poses = [], []
                     for fr in range(b * F, b * F + F):
                         if fr not in have:
-                            report.skipped.append({"file": str(_frame_path(seq, fr, "pose.txt")), "reason": "missing frame"})
+                            report.skipped.append(
+                                {"file": str(_frame_path(seq, fr, "pose.txt")), "reason": "missing frame"}
+                            )
                             continue
                         T = _safe_read(report, _frame_path(seq, fr, "pose.txt"), read_pose, "pose")
                         if T is not None and not _valid_pose(T):
-                            report.skipped.append({"file": str(_frame_path(seq, fr, "pose.txt")), "reason": "invalid pose (not finite / not rigid)"})
+                            report.skipped.append(
+                                {
+                                    "file": str(_frame_path(seq, fr, "pose.txt")),
+                                    "reason": "invalid pose (not finite / not rigid)",
+                                }
+                            )
                             T = None
                         if T is None:
                             continue
@@ -420,25 +475,31 @@ def prepare(raw: str | Path, out: str | Path, cfg: PrepareConfig = PrepareConfig
                             continue
                         depths.append(d)
                         poses.append(T)
-                        if fr == b * F + cfg.offset():
-                            images[b] = (fr, T, backproject_image(d, sc.K, cfg.max_depth, cfg.overlap_pixel_stride))
+                        if fr - b * F in offsets:
+                            images[fr] = (fr, T, backproject_image(d, sc.K, cfg.max_depth, cfg.overlap_pixel_stride))
                     if len(depths) >= cfg.min_fragment_frames:
                         pts = fuse_fragment(depths, poses, sc.K, cfg.voxel_size, cfg.max_depth)
                         if len(pts) >= cfg.min_fragment_points:
                             fragments[b] = (pts, FragmentIndex(pts, cfg.overlap_radius), poses[0])
                         else:
-                            report.skipped.append({"file": str(seq.path / f"block {b}"), "reason": f"fragment has {len(pts)} points"})
+                            report.skipped.append(
+                                {"file": str(seq.path / f"block {b}"), "reason": f"fragment has {len(pts)} points"}
+                            )
                     else:
-                        report.skipped.append({"file": str(seq.path / f"block {b}"), "reason": "no readable depth frame"})
+                        report.skipped.append(
+                            {"file": str(seq.path / f"block {b}"), "reason": "no readable depth frame"}
+                        )
                     bar.update(1)
                 # images need a readable colour file too
                 for b in list(images):
                     fr = images[b][0]
-                    cpath = _frame_path(seq, fr, "color.png")
+                    cpath = _frame_path(seq, fr, _color_kind(seq, fr))
                     if _safe_read(report, cpath, read_color, "colour") is None:
                         del images[b]
                     elif len(images[b][2]) == 0:
-                        report.skipped.append({"file": str(_frame_path(seq, fr, "depth.png")), "reason": "image has no valid depth"})
+                        report.skipped.append(
+                            {"file": str(_frame_path(seq, fr, "depth.png")), "reason": "image has no valid depth"}
+                        )
                         del images[b]
                 report.fragments += len(fragments)
                 report.images += len(images)
@@ -457,24 +518,26 @@ def prepare(raw: str | Path, out: str | Path, cfg: PrepareConfig = PrepareConfig
                             atomic_write_bytes(scene_out / INTRINSICS_FILE, _k_text(sc.K))
                             wrote_k = True
                         if copy_images:
-                            for kind in ("color.png", "depth.png"):
+                            for kind in (_color_kind(seq, fr), "depth.png"):
                                 dst = scene_out / seq.name / f"frame-{fr:06d}.{kind}"
                                 if not dst.exists():
                                     _atomic_copy(_frame_path(seq, fr, kind), dst)
                         if b not in used_frag:
                             atomic_save_npy(scene_out / seq.name / f"fragment-{b:03d}.npy", pts.astype(np.float32))
                             used_frag.add(b)
-                        entries[seq.split].append({
-                            "scene_name": sc.name,
-                            "image_file": f"{rel}/frame-{fr:06d}.color.png",
-                            "depth_file": f"{rel}/frame-{fr:06d}.depth.png",
-                            "cloud_file": f"{rel}/fragment-{b:03d}.npy",
-                            "overlap": ov,
-                            "cloud_to_image": np.linalg.inv(T_frag_from_img),
-                            "sequence": seq.name,
-                            "image_frame": fr,
-                            "fragment_frames": [b * F, b * F + F - 1],
-                        })
+                        entries[seq.split].append(
+                            {
+                                "scene_name": sc.name,
+                                "image_file": f"{rel}/frame-{fr:06d}.{_color_kind(seq, fr)}",
+                                "depth_file": f"{rel}/frame-{fr:06d}.depth.png",
+                                "cloud_file": f"{rel}/fragment-{b:03d}.npy",
+                                "overlap": ov,
+                                "cloud_to_image": np.linalg.inv(T_frag_from_img),
+                                "sequence": seq.name,
+                                "image_frame": fr,
+                                "fragment_frames": [b * F, b * F + F - 1],
+                            }
+                        )
     for split, rows in entries.items():
         write_metadata(out / "metadata" / f"{split}.pkl", rows)
         report.pairs[split] = len(rows)
@@ -495,7 +558,9 @@ def _angle_deg(R: np.ndarray) -> float:
 
 
 def _quantiles(x: np.ndarray) -> dict:
-    return {k: round(float(np.percentile(x, q)), 4) for k, q in (("p10", 10), ("median", 50), ("p90", 90), ("max", 100))}
+    return {
+        k: round(float(np.percentile(x, q)), 4) for k, q in (("p10", 10), ("median", 50), ("p90", 90), ("max", 100))
+    }
 
 
 def _k_text(K: np.ndarray) -> bytes:

@@ -4,6 +4,7 @@ The metadata functions need onnx only; the export names (``export_checkpoint`` .
 with it torch on first use, so metadata-only work (``m23d export MODEL.onnx --set``, ``m23d quantize``,
 ``bench/calibrate_acceptance.py --write-model``) runs without torch.
 """
+
 from importlib import import_module
 
 from .metadata import build_metadata, copy_with_matching, read_metadata, set_metadata

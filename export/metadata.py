@@ -1,4 +1,4 @@
-"""The ``metadata_props`` an exported m23d ONNX file carries (DESIGN §5).
+"""The ``metadata_props`` an exported m23d ONNX file carries (docs/DESIGN.md §5).
 
 Machine-read keys (names in ``m23d_infer.graph_io``; the runtime validates them):
     m23d_format_version     FORMAT_VERSION
@@ -11,6 +11,7 @@ Human-readable keys, all derived from the config (never read back; the config wi
     m23d_voxel_sizes_m, m23d_radii_m, m23d_kpconv_sigmas_m, m23d_matching (JSON),
     m23d_training_data (provenance["training_data"] when given), m23d_inputs, m23d_outputs.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,6 +25,37 @@ from m23d_infer.errors import ExportError
 
 #: Prefix of every key m23d writes.
 PREFIX = "m23d_"
+#: The ``MatchingConfig`` fields of the acceptance rule behind ``Registration.success``.
+RULE_FIELDS = ("min_inliers", "min_inlier_ratio", "min_inlier_coverage")
+#: Provenance key of a checkpoint (and of the models exported from it) holding its calibrated acceptance
+#: rule: ``{"min_inliers": ..., "min_inlier_ratio": ..., "min_inlier_coverage": ..., "calibration": {...}}``,
+#: written by ``bench/calibrate_acceptance.py --write-checkpoint``.
+ACCEPTANCE_RULE_KEY = "acceptance_rule"
+
+
+def stored_rule(provenance: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The calibrated acceptance rule in a provenance (``{field: value}`` of RULE_FIELDS), or None.
+
+    Raises ConfigError when the entry is there but is not such a rule (a hand-edited checkpoint).
+    """
+    from m23d_infer.errors import ConfigError
+
+    entry = (provenance or {}).get(ACCEPTANCE_RULE_KEY)
+    if entry is None:
+        return None
+    if not isinstance(entry, Mapping) or any(f not in entry for f in RULE_FIELDS):
+        raise ConfigError(f"provenance[{ACCEPTANCE_RULE_KEY!r}] must hold {', '.join(RULE_FIELDS)}, got {entry!r}")
+    return {
+        "min_inliers": int(entry["min_inliers"]),
+        "min_inlier_ratio": float(entry["min_inlier_ratio"]),
+        "min_inlier_coverage": float(entry["min_inlier_coverage"]),
+    }
+
+
+def describe_rule(matching) -> str:
+    """``min_inliers=30, min_inlier_ratio=0.3, min_inlier_coverage=0`` of a ``MatchingConfig`` (or a dict)."""
+    get = matching.get if isinstance(matching, Mapping) else lambda f: getattr(matching, f)
+    return ", ".join(f"{f}={get(f):g}" for f in RULE_FIELDS)
 
 
 def _floats(values: Sequence[float]) -> str:

@@ -25,6 +25,7 @@ same synthetic inputs with real neighbour structure, at two image sizes and two
 cloud sizes (the second case also trims every neighbour list, exercising dynamic
 K_i). See :func:`relative_error` for the error measure.
 """
+
 from __future__ import annotations
 
 import json
@@ -38,13 +39,12 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
-from m23d_infer import graph_io
-from m23d_infer.config import MatcherConfig
-from m23d_infer.errors import ExportError, M23DError
-
 from m23d.models.checkpoint import load_checkpoint
 from m23d.models.example_inputs import example_inputs
 from m23d.models.matcher import Matcher
+from m23d_infer import graph_io
+from m23d_infer.config import MatcherConfig
+from m23d_infer.errors import ExportError, M23DError
 
 from .metadata import build_metadata, check_output_path, set_metadata
 
@@ -126,9 +126,7 @@ class ExportReport:
             return "\n".join(lines)
         lines.append(f"{'case':<34} {'output':<11} {'shape':<20} {'max abs':>10} {'rel err':>10}")
         for r in self.verification:
-            lines.append(
-                f"{r.case:<34} {r.output:<11} {str(r.shape):<20} {r.max_abs:>10.2e} {r.rel_error:>10.2e}"
-            )
+            lines.append(f"{r.case:<34} {r.output:<11} {str(r.shape):<20} {r.max_abs:>10.2e} {r.rel_error:>10.2e}")
         worst = ", ".join(f"{k} {v.rel_error:.1e}" for k, v in self.worst_per_output().items())
         lines.append(f"worst relative error per output: {worst} (tolerance {self.tolerance:.0e})")
         return "\n".join(lines)
@@ -442,17 +440,26 @@ def export_checkpoint(
     """Export a checkpoint (``m23d.models.save_checkpoint``) to ONNX; see :func:`export_matcher`.
 
     The checkpoint's config, neighbour limits and provenance go into the metadata
-    (plus the checkpoint's path as given). ``matching`` replaces fields of the config's
-    ``MatchingConfig`` (runtime-only settings such as ``fine_topk``, e.g. from
-    ``bench/tune_matching.py``; the weights do not depend on them); the replaced fields are
-    recorded in the provenance as ``matching_overrides``. Raises the checkpoint loader's
-    ModelFormatError/ConfigError/InputFileError, ConfigError for an unknown matching field, or
-    ExportError.
+    (plus the checkpoint's path as given). A calibrated acceptance rule the checkpoint carries
+    (provenance ``acceptance_rule``, written by ``bench/calibrate_acceptance.py --write-checkpoint``)
+    replaces the config's ``min_inliers`` / ``min_inlier_ratio`` / ``min_inlier_coverage``; without
+    one, a one-line warning (``log``, else ``warnings.warn``) names the rule the model gets.
+    ``matching`` then replaces fields of the config's ``MatchingConfig`` (runtime-only settings
+    such as ``fine_topk``, e.g. from ``bench/tune_matching.py``; the weights do not depend on
+    them); the replaced fields are recorded in the provenance as ``matching_overrides``. Raises
+    the checkpoint loader's ModelFormatError/ConfigError/InputFileError, ConfigError for an
+    unknown matching field or a malformed stored rule, or ExportError.
     """
+    from .metadata import RULE_FIELDS, describe_rule, stored_rule
+
     check_output_path(out_path, ckpt_path)
     ckpt = load_checkpoint(ckpt_path)
     cfg, matcher = ckpt.config, ckpt.matcher
     provenance = dict(ckpt.provenance)
+    rule = stored_rule(provenance)
+    if rule is not None:
+        cfg = cfg.with_matching(**rule)
+        matcher.cfg = cfg  # the matching settings are not part of the graph
     provenance.setdefault("checkpoint", os.fspath(ckpt_path))  # the path as given, e.g. runs/<run>/last.pt
     if "validation" not in provenance:
         last_val = _last_validation(Path(ckpt_path), provenance.get("steps"))
@@ -462,6 +469,16 @@ def export_checkpoint(
         cfg = cfg.with_matching(**matching)
         matcher.cfg = cfg  # the matching settings are not part of the graph
         provenance["matching_overrides"] = dict(matching)
+    if rule is None and not set(RULE_FIELDS) <= set(matching or ()):
+        message = (
+            f"{os.fspath(ckpt_path)} carries no calibrated acceptance rule; the model gets "
+            f"{_rule_source(cfg)}: {describe_rule(cfg.matching)} (calibrate: bench/calibrate_acceptance.py "
+            f"--write-checkpoint; or pass --set)"
+        )
+        if log is not None:
+            log("warning: " + message)
+        else:
+            warnings.warn(message, stacklevel=2)
     return export_matcher(
         matcher,
         cfg,
@@ -475,6 +492,18 @@ def export_checkpoint(
         cases=cases,
         log=log,
     )
+
+
+def _rule_source(cfg: MatcherConfig) -> str:
+    """Where a config's acceptance rule comes from, in words: its preset's defaults, or its own values."""
+    from m23d_infer.config import PRESETS
+
+    from .metadata import RULE_FIELDS
+
+    preset = PRESETS.get(cfg.name)
+    if preset is not None and all(getattr(preset().matching, f) == getattr(cfg.matching, f) for f in RULE_FIELDS):
+        return f"the {cfg.name!r} preset's default rule"
+    return "the rule in the checkpoint's config"
 
 
 def _last_validation(ckpt_path: Path, steps: Any) -> dict | None:

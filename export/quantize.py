@@ -4,11 +4,12 @@ Dynamic quantisation stores the weights of the chosen operators as int8 and quan
 activations per call (no calibration data needed); everything else stays fp32, so the graph's
 inputs, outputs and m23d metadata are unchanged and the runtime loads the result like any model.
 Whether it pays is measured, not assumed: ``python -m m23d.bench.bench_precision`` reports the
-graph time and the accuracy change on ``synth-v1`` val (README "Precision modes").
+graph time and the accuracy change on ``synth-v1`` val (docs/BENCHMARKS.md, "Precision modes").
 
     from m23d.export.quantize import quantize_model
     quantize_model("m23d_lite.onnx", "m23d_lite-int8.onnx")
 """
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from m23d_infer import graph_io
-from m23d_infer.errors import ConfigError, ExportError
 from m23d_infer.dataset import atomic_write_bytes
+from m23d_infer.errors import ConfigError, ExportError
 from m23d_infer.graph import read_model_info
 
 from .metadata import PREFIX, check_output_path, read_metadata, set_metadata
@@ -46,8 +47,10 @@ class QuantizeReport:
     output_bytes: int
 
     def summary(self) -> str:
-        return (f"wrote {self.output} (int8 {','.join(self.ops)}): {self.output_bytes / 2**20:.1f} MiB "
-                f"from {self.source_bytes / 2**20:.1f} MiB")
+        return (
+            f"wrote {self.output} (int8 {','.join(self.ops)}): {self.output_bytes / 2**20:.1f} MiB "
+            f"from {self.source_bytes / 2**20:.1f} MiB"
+        )
 
 
 def quantize_model(source: str | os.PathLike, output: str | os.PathLike, ops: str = DEFAULT_OPS) -> QuantizeReport:

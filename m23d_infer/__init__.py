@@ -1,8 +1,9 @@
 """m23d_infer: the m23d runtime (numpy, ONNX Runtime, OpenCV, Open3D; never torch).
 
-    from m23d_infer import Registrar
-    reg = Registrar().register(image, cloud, K)   # reg.T_cam_from_cloud maps cloud -> camera
+from m23d_infer import Registrar
+reg = Registrar().register(image, cloud, K)   # reg.T_cam_from_cloud maps cloud -> camera
 """
+
 from m23d_infer.config import MatcherConfig, get_config
 from m23d_infer.errors import (
     ConfigError,
@@ -17,8 +18,17 @@ from m23d_infer.errors import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "Registrar", "Registration", "MatcherConfig", "get_config", "M23DError", "InputFileError",
-    "InputShapeError", "IntrinsicsError", "ConfigError", "ModelFormatError", "DataError",
+    "Registrar",
+    "Registration",
+    "MatcherConfig",
+    "get_config",
+    "M23DError",
+    "InputFileError",
+    "InputShapeError",
+    "IntrinsicsError",
+    "ConfigError",
+    "ModelFormatError",
+    "DataError",
 ]
 
 

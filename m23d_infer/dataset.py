@@ -17,6 +17,7 @@ layout ``<root>/metadata/train.pkl``).
 Pickles can run code when loaded; :func:`read_metadata` uses a restricted unpickler
 that only rebuilds plain Python containers and numpy arrays.
 """
+
 from __future__ import annotations
 
 import io
@@ -32,8 +33,19 @@ import numpy as np
 from m23d_infer.errors import DataError, InputFileError
 from m23d_infer.io.readers import read_cloud, read_depth, read_image, read_intrinsics, read_pose
 
-__all__ = ["read_metadata", "write_metadata", "load_pair", "check_files", "metadata_root", "Pair",
-           "read_color", "read_depth", "read_intrinsics", "read_pose", "read_cloud"]
+__all__ = [
+    "read_metadata",
+    "write_metadata",
+    "load_pair",
+    "check_files",
+    "metadata_root",
+    "Pair",
+    "read_color",
+    "read_depth",
+    "read_intrinsics",
+    "read_pose",
+    "read_cloud",
+]
 
 #: The keys every metadata entry has (2D3D-MATR format).
 METADATA_KEYS = ("scene_name", "image_file", "depth_file", "cloud_file", "overlap", "cloud_to_image")
@@ -129,11 +141,16 @@ def read_color(path: str | os.PathLike) -> np.ndarray:
 # --------------------------------------------------------------------------- metadata
 class _SafeUnpickler(pickle.Unpickler):
     _ALLOWED = {
-        ("numpy", "ndarray"), ("numpy", "dtype"),
-        ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-        ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-        ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
-        ("collections", "OrderedDict"), ("builtins", "bytearray"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy._core.multiarray", "scalar"),
+        ("numpy.core.numeric", "_frombuffer"),
+        ("numpy._core.numeric", "_frombuffer"),
+        ("collections", "OrderedDict"),
+        ("builtins", "bytearray"),
     }
 
     def find_class(self, module: str, name: str) -> Any:
@@ -175,12 +192,16 @@ def read_metadata(path: str | os.PathLike) -> list[dict]:
             raise DataError(f"{path}: entry {i} is a {type(e).__name__}, not a dict")
         missing = [k for k in METADATA_KEYS if k not in e]
         if missing:
-            raise DataError(f"{path}: entry {i} lacks the keys {missing} (2D3D-MATR format needs {list(METADATA_KEYS)})")
+            raise DataError(
+                f"{path}: entry {i} lacks the keys {missing} (2D3D-MATR format needs {list(METADATA_KEYS)})"
+            )
         try:
             T = np.asarray(e["cloud_to_image"], dtype=np.float64)
         except (TypeError, ValueError):
-            raise DataError(f"{path}: entry {i} cloud_to_image must be a finite 4x4 matrix of numbers, "
-                            f"got {e['cloud_to_image']!r:.80}") from None
+            raise DataError(
+                f"{path}: entry {i} cloud_to_image must be a finite 4x4 matrix of numbers, "
+                f"got {e['cloud_to_image']!r:.80}"
+            ) from None
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DataError(f"{path}: entry {i} cloud_to_image must be a finite 4x4 matrix, got shape {T.shape}")
         entry = dict(e)
@@ -224,8 +245,12 @@ def write_metadata(path: str | os.PathLike, entries: Iterable[dict]) -> None:
 def entry_files(entry: dict, root: str | os.PathLike) -> list[Path]:
     """The files an entry refers to: image, depth, cloud and its scene's intrinsics."""
     root = Path(root)
-    return [root / entry["image_file"], root / entry["depth_file"], root / entry["cloud_file"],
-            root / entry["scene_name"] / INTRINSICS_FILE]
+    return [
+        root / entry["image_file"],
+        root / entry["depth_file"],
+        root / entry["cloud_file"],
+        root / entry["scene_name"] / INTRINSICS_FILE,
+    ]
 
 
 def check_files(entries: Iterable[dict], root: str | os.PathLike) -> None:
@@ -267,12 +292,19 @@ def load_pair(entry: dict, root: str | os.PathLike, intrinsics_cache: dict | Non
     image = read_color(root / entry["image_file"])
     depth = read_depth(root / entry["depth_file"], DEPTH_SCALE)
     if depth.shape != image.shape[:2]:
-        raise DataError(f"depth {entry['depth_file']} is {depth.shape[1]}x{depth.shape[0]} but the image "
-                        f"{entry['image_file']} is {image.shape[1]}x{image.shape[0]}")
+        raise DataError(
+            f"depth {entry['depth_file']} is {depth.shape[1]}x{depth.shape[0]} but the image "
+            f"{entry['image_file']} is {image.shape[1]}x{image.shape[0]}"
+        )
     cloud = read_cloud(root / entry["cloud_file"])
     return Pair(
-        image=image, depth=depth, cloud=cloud, K=K.copy(),
+        image=image,
+        depth=depth,
+        cloud=cloud,
+        K=K.copy(),
         T_cam_from_cloud=np.asarray(entry["cloud_to_image"], np.float64).copy(),
-        scene_name=scene, image_file=entry["image_file"], cloud_file=entry["cloud_file"],
+        scene_name=scene,
+        image_file=entry["image_file"],
+        cloud_file=entry["cloud_file"],
         overlap=float(entry["overlap"]),
     )

@@ -22,6 +22,10 @@ class ImageAspectError(InputShapeError):
     """The image's aspect ratio differs from the model input's (resizing would distort it)."""
 
 
+class PriorPoseError(InputShapeError):
+    """A pose prior (``T_init``) that is not a finite 4x4 rigid transform (rotation, translation, 0 0 0 1)."""
+
+
 class ConfigError(M23DError, ValueError):
     """An unknown preset, an invalid config dict, or an incompatible checkpoint."""
 
@@ -40,3 +44,7 @@ class TrainingError(M23DError):
 
 class ExportError(M23DError):
     """Exporting a checkpoint to ONNX failed, or the exported graph disagrees with PyTorch."""
+
+
+class PretrainedWeightsError(M23DError):
+    """Pretrained encoder weights are missing (their wheel is not installed) or do not fit the architecture."""

@@ -18,7 +18,13 @@ published: the pose is scored even when the acceptance rule rejects it), except 
 registrar found no pose at all (``Registration.pose_found`` False: its identity
 placeholder is not an estimate), which is a failure. (Fragments live in a camera frame near the image's
 camera, so an identity "estimate" would otherwise register some pairs.)
+
+``protocol`` (:class:`m23d_infer.protocols.EvalProtocol`) says what is done to each pair first: ``near``
+(the default) nothing; ``any`` moves every cloud by a seeded random rigid transform (ground truth updated);
+``prior`` gives the registrar a seeded perturbation of the ground truth as ``register(..., T_init=...)``
+(only then is ``T_init`` passed, so a registrar without that argument runs ``near`` and ``any``).
 """
+
 from __future__ import annotations
 
 import json
@@ -31,11 +37,20 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from m23d_infer.dataset import atomic_write_bytes, check_files, check_writable, load_pair, metadata_root, read_metadata, subsample
+from m23d_infer.dataset import (
+    atomic_write_bytes,
+    check_files,
+    check_writable,
+    load_pair,
+    metadata_root,
+    read_metadata,
+    subsample,
+)
 from m23d_infer.errors import DataError, M23DError
 from m23d_infer.graph import ModelInfo
 from m23d_infer.metrics import MetricConfig, PairMetrics, SummaryRow, aggregate, pair_metrics
 from m23d_infer.progress import progress_bar
+from m23d_infer.protocols import EvalProtocol
 from m23d_infer.tables import text_table
 
 
@@ -66,8 +81,15 @@ class PairResult:
     T_est: list | None = None  # 4x4 as nested lists (None when the registrar gave none)
 
     def metrics(self) -> PairMetrics:
-        return PairMetrics(self.num_correspondences, self.inlier_ratio, self.feature_matched, self.rmse,
-                           self.registered, self.rre_deg, self.rte_m)
+        return PairMetrics(
+            self.num_correspondences,
+            self.inlier_ratio,
+            self.feature_matched,
+            self.rmse,
+            self.registered,
+            self.rre_deg,
+            self.rte_m,
+        )
 
 
 @dataclass
@@ -82,6 +104,7 @@ class EvalReport:
     mean: SummaryRow
     seconds: float = 0.0
     model: dict[str, Any] = field(default_factory=dict)  # the model file and its provenance, when known
+    protocol: dict[str, Any] = field(default_factory=lambda: {"name": "near"})  # EvalProtocol.to_dict()
 
     def table(self) -> str:
         """The per-scene table in the layout of the paper's Tables I-II: one column per
@@ -97,11 +120,23 @@ class EvalReport:
         return {
             "metadata": self.metadata,
             "use_depth": self.use_depth,
+            "protocol": self.protocol,
             "model": self.model,
             "metric_config": self.metric_config.to_dict(),
             "seconds": self.seconds,
             "mean": self.mean.to_dict(),
             "per_scene": {k: v.to_dict() for k, v in self.per_scene.items()},
+            "acceptance": self.acceptance(),
+        }
+
+    def acceptance(self) -> dict[str, int]:
+        """How many poses the model's rule accepted (``success``), and how many of those are wrong (RMSE >= the
+        registration threshold): the reliability of ``success`` on this split."""
+        accepted = [p for p in self.pairs if p.registrar_success]
+        return {
+            "pairs": len(self.pairs),
+            "accepted": len(accepted),
+            "accepted_wrong": sum(1 for p in accepted if not p.registered),
         }
 
     def to_dict(self) -> dict:
@@ -143,6 +178,11 @@ def model_record(registrar: Any) -> dict[str, Any]:
     return {"file": str(info.path), "provenance": dict(info.provenance), "matching": asdict(config.matching)}
 
 
+def protocol_key(pair) -> str:
+    """The name that seeds a pair's protocol draws: its scene, image and cloud files."""
+    return f"{pair.scene_name}|{pair.image_file}|{pair.cloud_file}"
+
+
 def _json_safe(x):
     if isinstance(x, dict):
         return {k: _json_safe(v) for k, v in x.items()}
@@ -157,10 +197,19 @@ def _json_safe(x):
     return x
 
 
-def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_json: str | os.PathLike | None = None,
-             progress: bool = True, use_depth: bool = False, root: str | os.PathLike | None = None,
-             metric_config: MetricConfig = MetricConfig(), limit: int | None = None,
-             every: int = 1, out_pairs: bool = True) -> EvalReport:
+def evaluate(
+    metadata_path: str | os.PathLike,
+    registrar: RegistrarLike,
+    out_json: str | os.PathLike | None = None,
+    progress: bool = True,
+    use_depth: bool = False,
+    root: str | os.PathLike | None = None,
+    metric_config: MetricConfig = MetricConfig(),
+    limit: int | None = None,
+    every: int = 1,
+    out_pairs: bool = True,
+    protocol: EvalProtocol | None = None,
+) -> EvalReport:
     """Register every pair of a split and compute IR / FMR / RR / RRE / RTE.
 
     Args:
@@ -175,6 +224,8 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
         every: evaluate every ``every``-th pair of the split (an even subsample over all scenes),
             applied before ``limit``.
         out_pairs: write the per-pair records to ``out_json`` too (False: the summary only).
+        protocol: ``near`` (None, the default: the pairs as stored), ``any`` or ``prior``; see the module
+            docstring and :mod:`m23d_infer.protocols`.
 
     Raises:
         DataError: the metadata is invalid, or refers to a missing file (the first one is named;
@@ -182,6 +233,7 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
         InputFileError: ``out_json`` cannot be written (checked before the first registration too).
     """
     t0 = time.perf_counter()
+    protocol = protocol or EvalProtocol()
     if out_json is not None:
         check_writable(out_json)
     entries = subsample(read_metadata(metadata_path), every, limit)
@@ -194,10 +246,14 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
     with progress_bar(total=len(entries), desc="eval", unit="pair", enabled=progress) as bar:
         for i, e in enumerate(entries):
             pair = load_pair(e, root, k_cache)
+            case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
+            prior = {} if case.T_init is None else {"T_init": case.T_init}
             t = time.perf_counter()
             reason = ""
             try:
-                reg = registrar.register(pair.image, pair.cloud, pair.K, depth=pair.depth if use_depth else None)
+                reg = registrar.register(
+                    pair.image, case.cloud, pair.K, depth=pair.depth if use_depth else None, **prior
+                )
             except M23DError as exc:  # a pair the registrar refuses is a failed pair, not the end of the run
                 reg, reason = None, f"{type(exc).__name__}: {exc}"
             dt = time.perf_counter() - t
@@ -213,21 +269,43 @@ def evaluate(metadata_path: str | os.PathLike, registrar: RegistrarLike, out_jso
                 timings = {str(k): float(v) for k, v in (getattr(reg, "timings", None) or {}).items()}
                 if not getattr(reg, "pose_found", True):
                     T_est = None  # the Registrar's "no pose found" placeholder is not an estimate
-            m = pair_metrics(pixels, points, T_est, pair.T_cam_from_cloud, pair.cloud, pair.depth, pair.K, metric_config)
-            results.append(PairResult(
-                index=i, scene_name=pair.scene_name, image_file=pair.image_file, cloud_file=pair.cloud_file,
-                overlap=pair.overlap, num_correspondences=m.num_correspondences, inlier_ratio=m.inlier_ratio,
-                feature_matched=bool(m.feature_matched), rmse=m.rmse, registered=bool(m.registered), rre_deg=m.rre_deg,
-                rte_m=m.rte_m, registrar_success=success, reason=reason, timings=timings, seconds=dt,
-                T_est=None if T_est is None else T_est.tolist(),
-            ))
+            m = pair_metrics(pixels, points, T_est, case.T_gt, case.cloud, pair.depth, pair.K, metric_config)
+            results.append(
+                PairResult(
+                    index=i,
+                    scene_name=pair.scene_name,
+                    image_file=pair.image_file,
+                    cloud_file=pair.cloud_file,
+                    overlap=pair.overlap,
+                    num_correspondences=m.num_correspondences,
+                    inlier_ratio=m.inlier_ratio,
+                    feature_matched=bool(m.feature_matched),
+                    rmse=m.rmse,
+                    registered=bool(m.registered),
+                    rre_deg=m.rre_deg,
+                    rte_m=m.rte_m,
+                    registrar_success=success,
+                    reason=reason,
+                    timings=timings,
+                    seconds=dt,
+                    T_est=None if T_est is None else T_est.tolist(),
+                )
+            )
             bar.update(1)
             if (i + 1) % 10 == 0 or i + 1 == len(entries):
                 bar.set_postfix_str(f"RR {100 * np.mean([r.registered for r in results]):.1f}%")
     per_scene, mean = aggregate([r.scene_name for r in results], [r.metrics() for r in results])
-    report = EvalReport(metadata=str(metadata_path), use_depth=use_depth, metric_config=metric_config, pairs=results,
-                        per_scene=per_scene, mean=mean, seconds=time.perf_counter() - t0,
-                        model=model_record(registrar))
+    report = EvalReport(
+        metadata=str(metadata_path),
+        use_depth=use_depth,
+        metric_config=metric_config,
+        pairs=results,
+        per_scene=per_scene,
+        mean=mean,
+        seconds=time.perf_counter() - t0,
+        model=model_record(registrar),
+        protocol=protocol.to_dict(),
+    )
     if out_json is not None:
         report.write_json(out_json, pairs=out_pairs)
     return report

@@ -1,4 +1,5 @@
 """The ONNX matcher graph: loading, metadata validation and running it with ONNX Runtime."""
+
 from __future__ import annotations
 
 import json
@@ -59,7 +60,8 @@ def parse_metadata(metadata: Mapping[str, str], path: Path) -> ModelInfo:
         raise ModelFormatError(f"{path}: neighbour limits / provenance metadata are not valid JSON") from None
     if len(limits) != config.points.num_stages or min(limits) <= 0:
         raise ModelFormatError(
-            f"{path}: {len(limits)} neighbour limits {limits} for {config.points.num_stages} stages; re-export the model"
+            f"{path}: {len(limits)} neighbour limits {limits} for {config.points.num_stages} stages; "
+            "re-export the model"
         )
     return ModelInfo(path, config, limits, version, provenance, dict(metadata))
 
@@ -107,7 +109,8 @@ class MatcherGraph:
             raise InputFileError(f"model file {path} does not exist")
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        # The arena keeps peak buffers alive between calls; without it memory returns to the OS (PLATFORM.md).
+        # The arena keeps peak buffers alive between calls; without it memory returns to the OS
+        # (a prototype matcher's attention over 4,800 tokens peaked at 3.9 GB with the arena; without it, half).
         options.enable_cpu_mem_arena = False
         options.log_severity_level = 3
         # Spinning intra-op threads busy-wait between kernels (and briefly after a run); see ALLOW_SPINNING.
@@ -119,9 +122,13 @@ class MatcherGraph:
             options.intra_op_num_threads = int(num_threads)
             options.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(path), sess_options=options, providers=available_providers(providers))
+            self.session = ort.InferenceSession(
+                str(path), sess_options=options, providers=available_providers(providers)
+            )
         except Exception as exc:  # ORT raises its own untyped errors for corrupt files
-            raise ModelFormatError(f"{path} is not a loadable ONNX model ({type(exc).__name__}: {str(exc)[:200]})") from None
+            raise ModelFormatError(
+                f"{path} is not a loadable ONNX model ({type(exc).__name__}: {str(exc)[:200]})"
+            ) from None
         meta = self.session.get_modelmeta().custom_metadata_map
         self.info = parse_metadata(meta, path)
         expected = graph_io.input_names(self.info.config.points.num_stages)

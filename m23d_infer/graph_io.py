@@ -18,6 +18,7 @@ Outputs (all L2-normalised along the last / channel axis):
     pcd_coarse       float32 (N_S-1, Dc)   point node (last-stage point) descriptors
     pcd_fine         float32 (N_0, Df)     stage-0 point descriptors
 """
+
 from __future__ import annotations
 
 OUTPUT_NAMES = ("img_coarse", "img_fine", "pcd_coarse", "pcd_fine")

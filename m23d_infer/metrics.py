@@ -1,4 +1,4 @@
-"""The published registration metrics (DESIGN §7, the paper's §IV "Metrics").
+"""The published registration metrics (docs/DESIGN.md §7, the paper's §IV "Metrics").
 
 * **Inlier Ratio (IR)** of a pair: the fraction of its correspondences (pixel y_i,
   cloud point x_i) with ``||T* x_i - K^-1(y_i)|| < 5 cm``, where ``T*`` is the
@@ -6,7 +6,7 @@
   image's depth at the nearest pixel centre (``round(u), round(v)``). A pixel outside
   the image or without a valid depth there (finite and > 0) counts as an outlier.
   A pair without correspondences has IR = 0.
-* **Feature Matching Recall (FMR)**: fraction of pairs with IR >= 0.1 (DESIGN §7;
+* **Feature Matching Recall (FMR)**: fraction of pairs with IR >= 0.1 (docs/DESIGN.md §7;
   the paper's formula writes ">", the difference only matters at exactly 0.1).
 * **Registration Recall (RR)**: fraction of pairs with
   ``RMSE = sqrt(mean_p ||T p - T* p||^2) < 0.1 m`` over the *input* cloud's points;
@@ -18,6 +18,7 @@
 
 All thresholds live in :class:`MetricConfig`, once.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -74,8 +75,14 @@ def _check_T(T: np.ndarray, name: str) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- per-pair metrics
-def inlier_mask(pixels: np.ndarray, points: np.ndarray, depth: np.ndarray, K: np.ndarray, T_gt: np.ndarray,
-                threshold: float = MetricConfig.inlier_threshold) -> np.ndarray:
+def inlier_mask(
+    pixels: np.ndarray,
+    points: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_gt: np.ndarray,
+    threshold: float = MetricConfig.inlier_threshold,
+) -> np.ndarray:
     """(N,) bool: correspondence i is an inlier (see the module docstring).
 
     Args:
@@ -152,8 +159,16 @@ class PairMetrics:
     rte_m: float
 
 
-def pair_metrics(pixels: np.ndarray, points: np.ndarray, T_est: np.ndarray | None, T_gt: np.ndarray, cloud: np.ndarray,
-                 depth: np.ndarray, K: np.ndarray, cfg: MetricConfig = MetricConfig()) -> PairMetrics:
+def pair_metrics(
+    pixels: np.ndarray,
+    points: np.ndarray,
+    T_est: np.ndarray | None,
+    T_gt: np.ndarray,
+    cloud: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    cfg: MetricConfig = MetricConfig(),
+) -> PairMetrics:
     """All metrics of one pair.
 
     Args:
@@ -234,5 +249,7 @@ def aggregate(scene_names: Iterable[str], metrics: Iterable[PairMetrics]) -> tup
         vals = [getattr(r, attr) for r in rows if not np.isnan(getattr(r, attr))]
         return float(np.mean(vals)) if vals else float("nan")
 
-    mean = SummaryRow(sum(r.pairs for r in rows), mean_of("ir"), mean_of("fmr"), mean_of("rr"), mean_of("rre_deg"), mean_of("rte_m"))
+    mean = SummaryRow(
+        sum(r.pairs for r in rows), mean_of("ir"), mean_of("fmr"), mean_of("rr"), mean_of("rre_deg"), mean_of("rte_m")
+    )
     return per_scene, mean

@@ -1,4 +1,5 @@
 """A picture of a registration: the cloud reprojected with the estimated pose over the image."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -68,6 +69,7 @@ def _project(cam: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndar
         return cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
     import cv2
 
-    uv, _ = cv2.projectPoints(cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(K, np.float64),
-                              np.asarray(dist, np.float64))
+    uv, _ = cv2.projectPoints(
+        cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(K, np.float64), np.asarray(dist, np.float64)
+    )
     return uv.reshape(-1, 2)

@@ -6,6 +6,7 @@
 The fallback prints at most once a second (carriage return on a terminal, one
 line per ~10 % otherwise), so logs stay short.
 """
+
 from __future__ import annotations
 
 import sys
@@ -74,7 +75,9 @@ def progress_bar(total: int | None = None, desc: str = "", unit: str = "it", ena
             from tqdm import tqdm
 
             tty = bool(getattr(sys.stderr, "isatty", lambda: False)())
-            bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True, mininterval=0.5 if tty else 10.0)
+            bar = tqdm(
+                total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True, mininterval=0.5 if tty else 10.0
+            )
         except ImportError:
             bar = _Printer(total, desc, unit, sys.stderr)
     try:

@@ -1,4 +1,5 @@
 """Registrar: image + cloud + K -> camera pose, through preprocess -> ONNX graph -> postprocess."""
+
 from __future__ import annotations
 
 import os
@@ -24,6 +25,7 @@ from m23d_infer.preprocess.validate import (
     validate_cloud,
     validate_distortion,
 )
+from m23d_infer.prior import check_prior, from_frame, frustum_mask, pose_difference, to_frame
 from m23d_infer.result import POSTPROCESS_STAGES, PREPROCESS_STAGES, Registration
 
 #: Default cap on stage-0 points after voxelisation (bounded memory and time).
@@ -107,7 +109,8 @@ class Registrar:
         if model is None:
             if not DEFAULT_MODEL_PATH.is_file():
                 raise ModelFormatError(
-                    f"no bundled model at {DEFAULT_MODEL_PATH}; pass model=PATH (CLI: --model PATH) to an ONNX file from `m23d export`"
+                    f"no bundled model at {DEFAULT_MODEL_PATH}; pass model=PATH (CLI: --model PATH) "
+                    "to an ONNX file from `m23d export`"
                 )
             model = DEFAULT_MODEL_PATH
         if not _is_int(max_points) or max_points < MIN_MAX_POINTS:
@@ -132,6 +135,7 @@ class Registrar:
         K: np.ndarray,
         depth: np.ndarray | None = None,
         dist: np.ndarray | None = None,
+        T_init: np.ndarray | None = None,
     ) -> Registration:
         """Estimate the pose of the camera that took ``image`` relative to ``cloud``.
 
@@ -147,6 +151,14 @@ class Registrar:
             depth: optional (H, W) depth of the image in metres (0 = no depth); only marks which
                 image patches can match.
             dist: optional OpenCV distortion coefficients of ``image`` (4, 5, 8, 12 or 14; used by PnP).
+            T_init: optional pose prior, a (4, 4) camera-from-cloud guess (as ``T_cam_from_cloud``). The
+                cloud is moved into the prior camera's frame and cropped to its view frustum, widened by
+                ``MatchingConfig.prior_margin_deg`` beyond each image edge, up to ``prior_max_range`` m
+                (so the cloud may be a room- or building-scale map in any frame; the 100 m extent limit
+                applies to the crop); the pose found is composed back, so ``T_cam_from_cloud`` is in the
+                cloud's own frame, and ``moved_from_prior_deg`` / ``_m`` say how far it is from the prior.
+                A frustum holding fewer than ``prior_min_points`` points (after voxelisation) gives
+                ``success=False`` with the reason. None (default): no prior, no crop.
 
         Returns:
             Registration with ``T_cam_from_cloud`` (x_cam = R p + t) and ``success``/``reason``.
@@ -154,11 +166,13 @@ class Registrar:
             behind the camera, ...) give ``success=False`` with a reason, never an exception.
 
         Raises:
-            InputShapeError (IntrinsicsError, ImageAspectError): invalid image, cloud, K, depth or
-                distortion, with a message saying what to fix.
+            InputShapeError (IntrinsicsError, ImageAspectError, PriorPoseError): invalid image, cloud, K,
+                depth, distortion or prior (not a finite rigid 4x4), with a message saying what to fix.
             ModelFormatError: the graph failed to run on valid inputs (not an m23d model after all).
         """
         cfg = self.config
+        prior = None if T_init is None else check_prior(T_init)
+        prior_fields: dict = {}  # the Registration's prior_* fields (none without a prior)
         timer = _Timer()
         total_start = time.perf_counter()
         with timer("image"):
@@ -166,7 +180,13 @@ class Registrar:
             depth_model = self._resize_depth(depth, prepared.original_hw)
             dist = validate_distortion(dist)
         with timer("voxel"):
-            points0, centre = self._prepare_cloud(cloud)
+            if prior is None:
+                points0, centre = self._prepare_cloud(cloud)
+            else:
+                points0, centre, n_frustum, reason = self._prepare_prior_cloud(cloud, prior, prepared.K)
+                prior_fields = {"prior_used": True, "prior_points": n_frustum}
+                if reason:
+                    return self._failure(reason, timer, total_start, **prior_fields)
         with timer("pyramid"):
             pyramid = build_point_pyramid(points0, cfg.points, self.info.neighbor_limits)
         with timer("partition"):
@@ -174,14 +194,18 @@ class Registrar:
             img_valid = image_node_valid(depth_model, self.image_patches, cfg.patches)
         reason = self._no_patches(point_patches.node_valid, img_valid, len(points0))
         if reason:
-            return self._failure(reason, timer, total_start)
+            return self._failure(reason, timer, total_start, **prior_fields)
         with timer("graph"):
             inputs = {"image": prepared.tensor, **pyramid.graph_inputs()}
             out = self.graph.run(inputs)
         with timer("coarse"):
-            coarse = coarse_match(out["img_coarse"], out["pcd_coarse"], img_valid, point_patches.node_valid, cfg.matching)
+            coarse = coarse_match(
+                out["img_coarse"], out["pcd_coarse"], img_valid, point_patches.node_valid, cfg.matching
+            )
         with timer("fine"):
-            fine = fine_match(out["img_fine"][0], out["pcd_fine"], coarse, self.image_patches, point_patches, cfg.matching)
+            fine = fine_match(
+                out["img_fine"][0], out["pcd_fine"], coarse, self.image_patches, point_patches, cfg.matching
+            )
         matched_points = pyramid.points[0][fine.point_indices]
         with timer("pnp"):
             pnp = solve_pnp(fine.pixels, matched_points, prepared.K, dist, cfg.matching, self.seed)
@@ -211,6 +235,12 @@ class Registrar:
                 T = T.copy()
                 T[:3, 3] = T[:3, 3] - T[:3, :3] @ centre
             points_out = matched_points.astype(np.float64) + centre
+        if prior is not None:  # the pose and points were in the prior camera's frame: x_cam = T (P p)
+            if pnp.success:
+                T = T @ prior
+                deg, metres = pose_difference(T, prior)
+                prior_fields.update(moved_from_prior_deg=deg, moved_from_prior_m=metres)
+            points_out = from_frame(prior, points_out)
         t = self._timings(timer, total_start)
         return Registration(
             T_cam_from_cloud=T,
@@ -224,6 +254,7 @@ class Registrar:
             confidence=self._confidence(inliers) if success else 0.0,
             inlier_coverage=coverage,
             timings=t,
+            **prior_fields,
         )
 
     # ---- helpers ----
@@ -232,6 +263,59 @@ class Registrar:
         cfg = self.config
         pts = validate_cloud(cloud, dtype=np.float64)
         check_cloud_extent(pts)
+        points0, centre = self._voxelise(pts)
+        need = cfg.patches.min_points_per_node + 1
+        if len(points0) < need:
+            raise InputShapeError(
+                f"after voxelisation at {cfg.points.voxel_size:g} m the point cloud has {len(points0)} points; a point "
+                f"patch needs at least {need}: pass a larger or denser cloud in metres (if it is in kilometres, "
+                "multiply by 1000)"
+            )
+        check_point_spacing(points0, cfg.points.voxel_size, max(cfg.points.radii()))
+        return points0, centre
+
+    def _prepare_prior_cloud(
+        self, cloud, prior: np.ndarray, K_model: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray | None, int, str]:
+        """The cloud moved into the prior camera's frame, cropped to its widened view frustum (``K_model``: the
+        model-size intrinsics), (re-centred,) voxelised and capped -> (stage-0 points f32, centre or None, points
+        in the frustum, "" or the reason why too few are left)."""
+        cfg, m = self.config, self.config.matching
+        pts = validate_cloud(cloud, dtype=np.float64)
+        cam = to_frame(prior, pts)
+        inside = frustum_mask(cam, K_model, cfg.image_size(), m.prior_margin_deg, m.prior_max_range)
+        n_in = int(inside.sum())
+        need = min(max(m.prior_min_points, cfg.patches.min_points_per_node + 1), self.max_points)
+        n0, points0, centre = 0, None, None
+        if n_in >= need:
+            cam = cam[inside]
+            check_cloud_extent(cam)
+            points0, centre = self._voxelise(cam)
+            n0 = len(points0)
+        if n0 >= need:
+            check_point_spacing(points0, cfg.points.voxel_size, max(cfg.points.radii()))
+            return points0, centre, n_in, ""
+        frustum = (
+            f"the pose prior's view frustum (widened by prior_margin_deg={m.prior_margin_deg:g} deg, up to "
+            f"prior_max_range={m.prior_max_range:g} m) holds {n_in} of the cloud's {len(pts)} points"
+        )
+        if n_in >= need:
+            frustum += f", {n0} after voxelisation at {cfg.points.voxel_size:g} m"
+        hint = "check the prior (camera-from-cloud, x_cam = R p + t, metres) or widen the margin or range"
+        inverse = np.linalg.inv(prior)
+        n_inv = int(
+            frustum_mask(to_frame(inverse, pts), K_model, cfg.image_size(), m.prior_margin_deg, m.prior_max_range).sum()
+        )
+        if n_inv >= max(need, 2 * n_in):
+            hint = (
+                f"its inverse would hold {n_inv}: is the prior the camera's pose in the cloud (cloud-from-camera, "
+                "e.g. a 7-Scenes pose.txt)? pass its inverse"
+            )
+        return None, None, n_in, f"{frustum}; at least {need} are needed: {hint}"
+
+    def _voxelise(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(Re-centre,) voxelise and cap float64 points -> (stage-0 points f32, centre or None)."""
+        cfg = self.config
         centre = None
         if float(np.abs(pts).max()) > RECENTRE_ABOVE:
             centre = np.round(np.median(pts, axis=0))  # the median: a few stray far points cannot pull it off the scene
@@ -241,14 +325,6 @@ class Registrar:
         if len(points0) > self.max_points:
             keep = np.random.default_rng(self.seed).choice(len(points0), self.max_points, replace=False)
             points0 = points0[np.sort(keep)]
-        need = cfg.patches.min_points_per_node + 1
-        if len(points0) < need:
-            raise InputShapeError(
-                f"after voxelisation at {cfg.points.voxel_size:g} m the point cloud has {len(points0)} points; a point "
-                f"patch needs at least {need}: pass a larger or denser cloud in metres (if it is in kilometres, "
-                "multiply by 1000)"
-            )
-        check_point_spacing(points0, cfg.points.voxel_size, max(cfg.points.radii()))
         return points0, centre
 
     def _no_patches(self, point_valid: np.ndarray, img_valid: np.ndarray | None, n_points: int) -> str:
@@ -262,7 +338,7 @@ class Registrar:
             return f"the depth map has no valid depth (0 < z <= {p.max_depth:g} m) in any image patch"
         return ""
 
-    def _failure(self, reason: str, timer: _Timer, total_start: float) -> Registration:
+    def _failure(self, reason: str, timer: _Timer, total_start: float, **prior_fields) -> Registration:
         return Registration(
             T_cam_from_cloud=np.eye(4),
             pixels=np.zeros((0, 2)),
@@ -272,6 +348,7 @@ class Registrar:
             success=False,
             reason=reason,
             timings=self._timings(timer, total_start),
+            **prior_fields,
         )
 
     @staticmethod
@@ -293,24 +370,37 @@ class Registrar:
         except (TypeError, ValueError) as exc:
             raise InputShapeError(f"depth must be a numeric (H, W) array in metres: {exc}") from None
         if depth.shape != tuple(image_hw):
-            raise InputShapeError(f"depth has shape {depth.shape} but the image is {tuple(image_hw)}; pass the image's own depth")
+            raise InputShapeError(
+                f"depth has shape {depth.shape} but the image is {tuple(image_hw)}; pass the image's own depth"
+            )
         return resize_depth(np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0), self.config.image_size())
 
-    def _refine(self, pnp: PnPResult, out: dict, points0: np.ndarray, pixels: np.ndarray, matched_points: np.ndarray,
-                K: np.ndarray, dist: np.ndarray | None) -> PnPResult:
+    def _refine(
+        self,
+        pnp: PnPResult,
+        out: dict,
+        points0: np.ndarray,
+        pixels: np.ndarray,
+        matched_points: np.ndarray,
+        K: np.ndarray,
+        dist: np.ndarray | None,
+    ) -> PnPResult:
         """PnP's pose refined by guided matching (``MatchingConfig.refine_*``), its inliers among the fine
         correspondences re-counted under the refined pose; ``pnp`` itself when it failed or refinement is off."""
         m = self.config.matching
         if not pnp.success:
             return pnp
-        ref = refine_pose(pnp.R, pnp.t, K, out["img_fine"][0], out["pcd_fine"], points0, m,
-                          self.config.patches.pixel_stride, dist)
+        ref = refine_pose(
+            pnp.R, pnp.t, K, out["img_fine"][0], out["pcd_fine"], points0, m, self.config.patches.pixel_stride, dist
+        )
         if not ref.refined:
             return pnp
         err, z = reprojection_errors(pixels, matched_points, K, dist, ref.R, ref.t)
         return replace(pnp, R=ref.R, t=ref.t, inliers=(err < m.pnp_reprojection_px) & (z > 0))
 
-    def _accept(self, pnp_success: bool, reason: str, inliers: np.ndarray, coverage: float | None = None) -> tuple[bool, str]:
+    def _accept(
+        self, pnp_success: bool, reason: str, inliers: np.ndarray, coverage: float | None = None
+    ) -> tuple[bool, str]:
         """The acceptance rule (MatchingConfig: min_inliers, min_inlier_ratio, min_inlier_coverage)."""
         m = self.config.matching
         if not pnp_success:

@@ -1,4 +1,5 @@
 """The result of one registration."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -35,6 +36,11 @@ class Registration:
             grid over the image that hold at least one inlier (MatchingConfig).
         timings: seconds per stage (``PREPROCESS_STAGES``, ``graph``, ``POSTPROCESS_STAGES``), their
             sums ``preprocess`` and ``postprocess``, and ``total``.
+        prior_used: the registration was given a pose prior (``T_init``); the fields below are None without one.
+        prior_points: the cloud's points inside the prior's widened view frustum (before voxelisation).
+        moved_from_prior_deg, moved_from_prior_m: how far the pose found is from the prior: the angle of
+            ``R R_init^T`` (degrees) and the distance between the two camera centres (m); None when no pose
+            was found. Both are independent of the cloud's frame.
     """
 
     T_cam_from_cloud: np.ndarray
@@ -48,6 +54,10 @@ class Registration:
     confidence: float = 0.0
     inlier_coverage: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+    prior_used: bool = False
+    prior_points: int | None = None
+    moved_from_prior_deg: float | None = None
+    moved_from_prior_m: float | None = None
 
     @property
     def R(self) -> np.ndarray:
@@ -77,4 +87,12 @@ class Registration:
             "confidence": float(self.confidence),
             "inlier_coverage": float(self.inlier_coverage),
             "timings": {k: float(v) for k, v in self.timings.items()},
+            "prior_used": bool(self.prior_used),
+            "prior_points": None if self.prior_points is None else int(self.prior_points),
+            "moved_from_prior_deg": _float_or_none(self.moved_from_prior_deg),
+            "moved_from_prior_m": _float_or_none(self.moved_from_prior_m),
         }
+
+
+def _float_or_none(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)

@@ -1,4 +1,5 @@
 """Plain-text and Markdown tables (the runtime's eval report and the bench scripts print these)."""
+
 from __future__ import annotations
 
 from typing import Sequence

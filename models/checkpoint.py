@@ -10,6 +10,7 @@ Layout::
 Training-only parameters live only under ``train_state["aux_model"]``; the
 matcher's state_dict holds the inference network only (kernel points included).
 """
+
 from __future__ import annotations
 
 import os
@@ -152,6 +153,23 @@ def load_checkpoint(path: str | os.PathLike, *, weights_only: bool = True) -> Ch
     matcher.eval()
     provenance = data.get("provenance") or {}
     return Checkpoint(cfg, matcher, limits, dict(provenance), data.get("train_state"))
+
+
+def update_provenance(path: str | os.PathLike, changes: dict[str, Any]) -> Path:
+    """Set keys of a checkpoint's provenance in place (e.g. its calibrated ``acceptance_rule``).
+
+    Everything else (config, weights, neighbour limits, train_state) is kept as it is. The file is
+    validated by :func:`load_checkpoint` first and replaced atomically (tmp + rename), so a failure
+    leaves the original untouched. Raises what :func:`load_checkpoint` raises.
+    """
+    path = Path(path)
+    load_checkpoint(path)  # typed errors for a missing, foreign or broken file, before anything is written
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    data["provenance"] = {**(data.get("provenance") or {}), **changes}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
+    return path
 
 
 def _load_state(matcher: Matcher, state: dict, path: Path) -> None:

@@ -1,4 +1,5 @@
 """Parameter count and FLOPs of the matcher for a config (used by the benchmark)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -4,6 +4,7 @@ Not a data set: the cloud is a "room corner" (a bumpy floor and two walls)
 sampled densely enough that, after voxelisation at the stage-0 voxel, the
 surfaces are fully occupied, which gives neighbour counts like real scans.
 """
+
 from __future__ import annotations
 
 from typing import Sequence

@@ -1,4 +1,4 @@
-"""ResNet + FPN image encoder (DESIGN §3 "Image backbone").
+"""ResNet + FPN image encoder (docs/DESIGN.md §3, "Image backbone").
 
 GroupNorm (groups = min(max_groups, channels // min_group_channels)) and
 LeakyReLU everywhere. Encoder: 7x7 stride-2 stem, then ``blocks_per_stage``
@@ -11,6 +11,7 @@ Shapes for an input of (1, 1, H, W), H and W multiples of 8:
     coarse  (1, coarse_dim, H/8, W/8)
     fine    (1, fine_dim, H/s, W/s)   s = ``fine_stride`` (1 = full resolution)
 """
+
 from __future__ import annotations
 
 import torch
@@ -80,7 +81,9 @@ class FPNLevel(nn.Module):
         super().__init__()
         self.lateral = nn.Conv2d(skip_dim, skip_dim, 1)
         self.reduce = nn.Conv2d(top_dim, skip_dim, 1, bias=False)
-        self.smooth = nn.Sequential(ConvBlock(skip_dim, skip_dim, 3, 1, cfg), nn.Conv2d(skip_dim, skip_dim, 3, padding=1))
+        self.smooth = nn.Sequential(
+            ConvBlock(skip_dim, skip_dim, 3, 1, cfg), nn.Conv2d(skip_dim, skip_dim, 3, padding=1)
+        )
 
     def forward(self, skip: torch.Tensor, top: torch.Tensor) -> torch.Tensor:
         return self.smooth(self.lateral(skip) + _up2(self.reduce(top)))

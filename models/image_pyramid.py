@@ -1,4 +1,5 @@
-"""Image token grid -> multi-level coarse image node descriptors (DESIGN §3 "Patches")."""
+"""Image token grid -> multi-level coarse image node descriptors (docs/DESIGN.md §3, "Patches")."""
+
 from __future__ import annotations
 
 import torch

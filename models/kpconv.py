@@ -1,10 +1,11 @@
 """KPConv (rigid kernel points) with shadow-padded gathers.
 
 Neighbour index arrays are padded with ``len(support)`` (the "shadow" point,
-see DESIGN §3). Inside the graph a shadow row is appended to the support
+see docs/DESIGN.md §3). Inside the graph a shadow row is appended to the support
 points (at 1e6 m, so every kernel influence on it is 0) and to the support
 features (0), so every index, padding included, is in range for ONNX Gather.
 """
+
 from __future__ import annotations
 
 import functools

@@ -1,4 +1,5 @@
 """Small building blocks shared by the image and point networks."""
+
 from __future__ import annotations
 
 import torch

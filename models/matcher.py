@@ -1,6 +1,6 @@
 """The M23D matcher network (inference part only; MAE/RL live in ``m23d.train``).
 
-Data flow (DESIGN §3), batch size 1:
+Data flow (docs/DESIGN.md §3), batch size 1:
 
     image (1,1,H,W) --ImageBackbone--> coarse (1,Ci,H/8,W/8) --resize to (gh,gw), Linear, +PE2d--> img tokens (T,D)
                                    \\-> fine (1,Df,H/s,W/s) --L2--> img_fine
@@ -12,6 +12,7 @@ Data flow (DESIGN §3), batch size 1:
 with (gh, gw) = cfg.token_grid(H, W), T = gh*gw, D = cfg.transformer.d_model,
 s = cfg.patches.pixel_stride.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,13 +22,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from m23d_infer import graph_io
-from m23d_infer.config import MatcherConfig
+from m23d_infer.config import ImageBackboneConfig, MatcherConfig
 from m23d_infer.errors import InputShapeError
 
 from .image_backbone import ImageBackbone
 from .image_pyramid import ImagePyramid
 from .point_backbone import PointBackbone
 from .positional_encoding import PositionalEncoding, centered, token_coordinates
+from .pretrained_encoder import HybridImageEncoder, PretrainedImageEncoder
 from .transformer import CrossModalTransformer
 
 
@@ -65,7 +67,7 @@ class Matcher(nn.Module):
         super().__init__()
         self.cfg = cfg
         t = cfg.transformer
-        self.image_backbone = ImageBackbone(cfg.image)
+        self.image_backbone = build_image_encoder(cfg.image)
         self.point_backbone = PointBackbone(cfg.points)
         self.img_in_proj = nn.Linear(cfg.image.coarse_dim, t.d_model)
         self.pcd_in_proj = nn.Linear(cfg.points.stage_dims[-1], t.d_model)
@@ -163,6 +165,22 @@ class Matcher(nn.Module):
         return img_coarse, enc.img_fine, pcd_coarse, enc.pcd_fine
 
 
-def build_matcher(cfg: MatcherConfig) -> Matcher:
-    """A randomly initialised matcher for ``cfg`` (eval mode is up to the caller)."""
-    return Matcher(cfg)
+def build_image_encoder(cfg: ImageBackboneConfig) -> nn.Module:
+    """The image encoder ``cfg.encoder`` names (same interface: image -> coarse map, fine map)."""
+    if cfg.encoder == "resnet_fpn":
+        return ImageBackbone(cfg)
+    if cfg.encoder == "resnet_fpn+xfeat":
+        return HybridImageEncoder(cfg)
+    return PretrainedImageEncoder(cfg)
+
+
+def build_matcher(cfg: MatcherConfig, pretrained: bool = False) -> Matcher:
+    """A randomly initialised matcher for ``cfg`` (eval mode is up to the caller).
+
+    ``pretrained``: load a pretrained image encoder's weights from its wheel (a fresh training run);
+    a matcher about to receive a checkpoint's ``state_dict`` needs no wheel.
+    """
+    matcher = Matcher(cfg)
+    if pretrained and hasattr(matcher.image_backbone, "load_pretrained"):
+        matcher.image_backbone.load_pretrained()
+    return matcher

@@ -1,4 +1,4 @@
-"""KPFCNN point encoder/decoder (DESIGN §3 "Point backbone").
+"""KPFCNN point encoder/decoder (docs/DESIGN.md §3, "Point backbone").
 
 Stage 0 runs on the input (voxelised) points, stage i >= 1 on the voxel
 centroids of stage i. Neighbour arrays come from outside the network
@@ -12,6 +12,7 @@ Decoder, i = S-2 .. 0:
     x = Unary(cat(interp(x, upsampling[i]), enc_i) -> decoder_dims[S-2-i]); finally Linear -> fine_dim,
     interp = inverse-squared-distance weights over the ``interp_neighbors`` nearest upsampling neighbours.
 """
+
 from __future__ import annotations
 
 import torch

@@ -1,4 +1,5 @@
 """Fourier positional encodings of image token coordinates and point node coordinates."""
+
 from __future__ import annotations
 
 import torch
@@ -15,9 +16,7 @@ class FourierEmbedding(nn.Module):
     def __init__(self, num_frequencies: int):
         super().__init__()
         self.num_frequencies = num_frequencies
-        self.register_buffer(
-            "frequencies", 2.0 ** torch.arange(num_frequencies, dtype=torch.float32), persistent=False
-        )
+        self.register_buffer("frequencies", 2.0 ** torch.arange(num_frequencies, dtype=torch.float32), persistent=False)
 
     def output_dim(self, input_dim: int) -> int:
         return input_dim * (2 * self.num_frequencies + 1)

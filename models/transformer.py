@@ -4,6 +4,7 @@ Plain matmul/softmax attention (exports to a handful of ONNX ops that ORT runs
 fast). Post-LayerNorm layers, ReLU FFN, no dropout (dropout=0 in the reference
 configuration). Batch size is 1, so tokens are 2-D: (T, d_model).
 """
+
 from __future__ import annotations
 
 import math

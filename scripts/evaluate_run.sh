@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
-# Evaluate a training checkpoint the way the README's "Default model" section reports it, writing every
-# record the README cites into RECORDS (named by the checkpoint's total steps S, read from its provenance):
+# Evaluate a training checkpoint the way docs/TRAINING.md ("Default model") reports it, writing every
+# record the docs cite into RECORDS (named by the checkpoint's total steps S, read from its provenance):
 #   1. export the checkpoint (the acceptance rule of its config)                  -> MODELS/m23d-S-exported.onnx
 #   2. calibrate the acceptance rule on val, measure it on test (every CAL_EVERY-th pair) and write a copy of
 #      the model that carries the chosen rule                                     -> RECORDS/calibrate_acceptance-S-everyK.txt,
 #                                                                                    MODELS/m23d-S.onnx
 #   3. m23d eval on test, refined and PnP-only (two processes, one thread each)   -> RECORDS/test-S-refine.json, test-S.json
+#      and, with REAL_VAL (a real val split's .pkl), on it (every REAL_EVERY-th pair) -> RECORDS/realval-S-refine.json
 #   4. the bundled sample (pose, inliers, success, RMSE, wall time) and overlay   -> RECORDS/sample-S.json, MODELS/overlay-S.png
 #   5. the real TUM frame, 5 random rigid transforms (skipped without the frame) -> RECORDS/realdata_tum-S-refine.txt
 #   6. the generalisation check on DATA and on each EXTRA_DATA                    -> RECORDS/generalisation-S[-NAME].{json,txt}
 # Usage: bash scripts/evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]   (DATA: a metadata folder)
-# Environment: MODELS (default: eval-S beside the checkpoint), CAL_EVERY (3), EVAL_EVERY (1), GEN_PAIRS (60).
+# Environment: MODELS (default: eval-S beside the checkpoint), CAL_EVERY (3), EVAL_EVERY (1), GEN_PAIRS (60),
+#   REAL_VAL (none), REAL_EVERY (3). The calibrated rule is also stored in CHECKPOINT (--write-checkpoint), so a
+#   later `m23d export CHECKPOINT` reproduces the calibrated model.
 # About 15 min on the 2-core CPU for `lite` (2026-12-14: calibration ~7, the two evaluations ~6, the rest ~2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -41,7 +44,7 @@ calibration="$records/calibrate_acceptance-$S-every$cal_every.txt"
 status=0
 python bench/calibrate_acceptance.py --model "$models/m23d-$S-exported.onnx" --val "$data/val.pkl" --test "$data/test.pkl" \
   --every "$cal_every" --threads 2 --records "$models/calibration-records.json" --write-model "$models/m23d-$S.onnx" \
-  > "$calibration" 2>&1 || status=$?
+  --write-checkpoint "$ckpt" > "$calibration" 2>&1 || status=$?
 # exit 1: no rule met both bounds (the chosen one is written all the same); anything else is an error
 [ "$status" -le 1 ] || { cat "$calibration" >&2; exit "$status"; }
 grep -A 1 "^chosen:" "$calibration"
@@ -56,6 +59,11 @@ m23d eval "$data/test.pkl" --model "$models/m23d-$S-pnponly.onnx" --every "$eval
 pnponly=$!
 wait "$refined" || { cat "$models/eval-refine.txt" >&2; exit 1; }
 wait "$pnponly" || { cat "$models/eval-pnponly.txt" >&2; exit 1; }
+if [ -n "${REAL_VAL:-}" ]; then
+  echo "evaluating on the real val split $REAL_VAL (every ${REAL_EVERY:-3} pairs) ..."
+  m23d eval "$REAL_VAL" --model "$models/m23d-$S.onnx" --every "${REAL_EVERY:-3}" --threads 2 --quiet --summary-only \
+    --out "$records/realval-$S-refine.json" > "$models/eval-realval.txt" 2>&1 || { cat "$models/eval-realval.txt" >&2; exit 1; }
+fi
 
 echo "the bundled sample ..."
 start=$(date +%s%N)

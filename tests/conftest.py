@@ -1,5 +1,6 @@
 """Shared fixtures: a random-initialised *tiny* m23d model exported to ONNX once per test session, and a tiny
 training checkpoint with a toy split for the report tools."""
+
 from __future__ import annotations
 
 import hashlib
@@ -10,11 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-
 ROOT = Path(__file__).resolve().parents[1]
 #: Sources whose content decides the exported tiny model (a change re-exports it).
-_MODEL_SOURCES = ("models", "export", "m23d_infer/config.py", "m23d_infer/graph_io.py",
-                  "m23d_infer/preprocess/pyramid.py")
+_MODEL_SOURCES = (
+    "models",
+    "export",
+    "m23d_infer/config.py",
+    "m23d_infer/graph_io.py",
+    "m23d_infer/preprocess/pyramid.py",
+)
 
 
 def _model_key() -> str:
@@ -80,8 +85,11 @@ def tiny_scene():
     rng = np.random.default_rng(0)
     u, v = rng.uniform(0, 1.3, (2, 3, 4000))  # a floor and two walls, 1.3 m, voxelised, 1500 points
     bump = 0.06 * np.sin(2.5 * u / 1.3 * np.pi) * np.cos(1.5 * v / 1.3 * np.pi)
-    faces = [np.stack([u[0], v[0], bump[0]], 1), np.stack([0.3 * bump[1], u[1], v[1]], 1),
-             np.stack([u[2], -0.3 * bump[2], v[2]], 1)]
+    faces = [
+        np.stack([u[0], v[0], bump[0]], 1),
+        np.stack([0.3 * bump[1], u[1], v[1]], 1),
+        np.stack([u[2], -0.3 * bump[2], v[2]], 1),
+    ]
     cloud = voxel_downsample(np.concatenate(faces), 0.025)
     cloud = cloud[np.sort(rng.permutation(len(cloud))[:1500])] + np.array([-0.5, -0.5, 1.5], np.float32)
     low = rng.random((12, 12, 3))
@@ -111,10 +119,18 @@ def make_tiny_checkpoint(tmp_path_factory):
         cfg = cfg or tiny_config()
         torch.manual_seed(0)
         folder = tmp_path_factory.mktemp("tiny_checkpoint")
-        ckpt = save_checkpoint(folder / "tiny.pt", build_matcher(cfg), default_neighbor_limits(cfg.points),
-                               provenance=provenance)
-        split = {"num_train": 2, "num_val": 2, "num_points": 1500, "seed": 0, "height": cfg.image_height,
-                 "width": cfg.image_width, **split}
+        ckpt = save_checkpoint(
+            folder / "tiny.pt", build_matcher(cfg), default_neighbor_limits(cfg.points), provenance=provenance
+        )
+        split = {
+            "num_train": 2,
+            "num_val": 2,
+            "num_points": 1500,
+            "seed": 0,
+            "height": cfg.image_height,
+            "width": cfg.image_width,
+            **split,
+        }
         return ckpt, write_box_room_split(folder / "toy", **split)
 
     return make

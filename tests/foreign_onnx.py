@@ -1,4 +1,5 @@
 """A valid ONNX file that is not an m23d matcher (one Identity node), optionally with metadata."""
+
 from pathlib import Path
 
 
@@ -7,7 +8,8 @@ def write_identity_onnx(path, metadata: dict | None = None) -> Path:
     from onnx import TensorProto, helper
 
     graph = helper.make_graph(
-        [helper.make_node("Identity", ["x"], ["y"])], "other",
+        [helper.make_node("Identity", ["x"], ["y"])],
+        "other",
         [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
     )

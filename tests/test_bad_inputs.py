@@ -1,4 +1,4 @@
-"""The bad-input corpus (issue 7, part 1): every bad input gets a clear answer.
+"""The bad-input corpus: every bad input gets a clear answer.
 
 Each case is run through the Python API (readers + ``Registrar.register``) and
 through the CLI (``m23d register`` via typer's CliRunner; a few also as a real
@@ -24,6 +24,7 @@ Decisions documented here (and in the runtime's docstrings):
   ``test_points_behind_camera_fail_in_pnp``); through ``register`` the
   invariant checked is that a success never puts its inliers behind the camera.
 """
+
 from __future__ import annotations
 
 import json
@@ -218,117 +219,311 @@ K0 = np.array([[140.0, 0.0, 79.5], [0.0, 140.0, 79.5], [0.0, 0.0, 1.0]])
 CASES = [
     # ---- image files
     Case("image_missing", lambda e: {"image": e.new("nope.png")}, "error", InputFileError, "not found"),
-    Case("image_truncated_png", lambda e: {"image": _truncate(e.image, e.new("cut.png"))}, "error", InputFileError,
-         "truncated"),
-    Case("image_garbage_png", lambda e: {"image": _garbage(e.new("garbage.png"))}, "error", InputFileError,
-         "not a readable image|cannot decode"),
-    Case("image_empty_file", lambda e: {"image": (e.new("empty.png").write_bytes(b""), e.new("empty.png"))[1]},
-         "error", InputFileError, "empty"),
-    Case("image_unknown_extension", lambda e: {"image": _garbage(e.new("image.gif"))}, "error", InputFileError,
-         "unknown extension"),
-    Case("image_is_directory", lambda e: {"image": (e.new("dir.png").mkdir(exist_ok=True), e.new("dir.png"))[1]},
-         "error", InputFileError, "directory"),
+    Case(
+        "image_truncated_png",
+        lambda e: {"image": _truncate(e.image, e.new("cut.png"))},
+        "error",
+        InputFileError,
+        "truncated",
+    ),
+    Case(
+        "image_garbage_png",
+        lambda e: {"image": _garbage(e.new("garbage.png"))},
+        "error",
+        InputFileError,
+        "not a readable image|cannot decode",
+    ),
+    Case(
+        "image_empty_file",
+        lambda e: {"image": (e.new("empty.png").write_bytes(b""), e.new("empty.png"))[1]},
+        "error",
+        InputFileError,
+        "empty",
+    ),
+    Case(
+        "image_unknown_extension",
+        lambda e: {"image": _garbage(e.new("image.gif"))},
+        "error",
+        InputFileError,
+        "unknown extension",
+    ),
+    Case(
+        "image_is_directory",
+        lambda e: {"image": (e.new("dir.png").mkdir(exist_ok=True), e.new("dir.png"))[1]},
+        "error",
+        InputFileError,
+        "directory",
+    ),
     # ---- cloud files
     Case("cloud_missing", lambda e: {"cloud": e.new("nope.ply")}, "error", InputFileError, "not found"),
-    Case("cloud_truncated_ply",
-         lambda e: {"cloud": _truncate(_ply(e, "full.ply", e.arrays["cloud"]), e.new("cut.ply"))},
-         "error", InputFileError, "truncated"),
-    Case("cloud_garbage_ply", lambda e: {"cloud": _garbage(e.new("garbage.ply"))}, "error", InputFileError,
-         "not a PLY"),
-    Case("cloud_truncated_npy", lambda e: {"cloud": _truncate(e.cloud, e.new("cut.npy"))}, "error", InputFileError,
-         "npy"),
-    Case("cloud_unknown_extension", lambda e: {"cloud": _garbage(e.new("cloud.las"))}, "error", InputFileError,
-         "unknown extension"),
-    Case("cloud_ragged_txt", lambda e: {"cloud": (e.new("ragged.xyz").write_text("0 0 1\n1 1\n2 2 2\n"),
-                                                  e.new("ragged.xyz"))[1]}, "error", InputFileError, "different"),
-    Case("cloud_two_columns", lambda e: {"cloud": (e.new("two.txt").write_text("0 1\n1 2\n3 4\n5 6\n"),
-                                                   e.new("two.txt"))[1]}, "error", InputFileError, "x y z"),
-    Case("cloud_empty", lambda e: _cloud(e, "empty.npy", np.zeros((0, 3), np.float32)), "error", InputFileError,
-         "no points"),
+    Case(
+        "cloud_truncated_ply",
+        lambda e: {"cloud": _truncate(_ply(e, "full.ply", e.arrays["cloud"]), e.new("cut.ply"))},
+        "error",
+        InputFileError,
+        "truncated",
+    ),
+    Case(
+        "cloud_garbage_ply", lambda e: {"cloud": _garbage(e.new("garbage.ply"))}, "error", InputFileError, "not a PLY"
+    ),
+    Case(
+        "cloud_truncated_npy", lambda e: {"cloud": _truncate(e.cloud, e.new("cut.npy"))}, "error", InputFileError, "npy"
+    ),
+    Case(
+        "cloud_unknown_extension",
+        lambda e: {"cloud": _garbage(e.new("cloud.las"))},
+        "error",
+        InputFileError,
+        "unknown extension",
+    ),
+    Case(
+        "cloud_ragged_txt",
+        lambda e: {"cloud": (e.new("ragged.xyz").write_text("0 0 1\n1 1\n2 2 2\n"), e.new("ragged.xyz"))[1]},
+        "error",
+        InputFileError,
+        "different",
+    ),
+    Case(
+        "cloud_two_columns",
+        lambda e: {"cloud": (e.new("two.txt").write_text("0 1\n1 2\n3 4\n5 6\n"), e.new("two.txt"))[1]},
+        "error",
+        InputFileError,
+        "x y z",
+    ),
+    Case(
+        "cloud_empty",
+        lambda e: _cloud(e, "empty.npy", np.zeros((0, 3), np.float32)),
+        "error",
+        InputFileError,
+        "no points",
+    ),
     # ---- cloud contents
     Case("cloud_1_point", lambda e: _cloud(e, "one.npy", [[0.0, 0.0, 2.0]]), "error", InputShapeError, "at least"),
-    Case("cloud_3_points", lambda e: _cloud(e, "three.npy", [[0, 0, 2], [1, 0, 2], [0, 1, 2.0]]), "error",
-         InputShapeError, "at least"),
-    Case("cloud_10_points_spread", lambda e: _cloud(e, "ten.npy", e.arrays["cloud"][::150][:10]), "fail",
-         match="no point patch"),
-    Case("cloud_10_points_clustered",
-         lambda e: _cloud(e, "ten_c.npy", np.array([0.0, 0.0, 2.0]) + 0.03 * np.c_[np.arange(10) % 4, np.arange(10) // 4,
-                                                                                 np.zeros(10)]),
-         "fail"),
-    Case("cloud_identical_points", lambda e: _cloud(e, "same.npy", np.tile([[0.5, 0.2, 2.0]], (500, 1))), "error",
-         InputShapeError, "identical"),
+    Case(
+        "cloud_3_points",
+        lambda e: _cloud(e, "three.npy", [[0, 0, 2], [1, 0, 2], [0, 1, 2.0]]),
+        "error",
+        InputShapeError,
+        "at least",
+    ),
+    Case(
+        "cloud_10_points_spread",
+        lambda e: _cloud(e, "ten.npy", e.arrays["cloud"][::150][:10]),
+        "fail",
+        match="no point patch",
+    ),
+    Case(
+        "cloud_10_points_clustered",
+        lambda e: _cloud(
+            e,
+            "ten_c.npy",
+            np.array([0.0, 0.0, 2.0]) + 0.03 * np.c_[np.arange(10) % 4, np.arange(10) // 4, np.zeros(10)],
+        ),
+        "fail",
+    ),
+    Case(
+        "cloud_identical_points",
+        lambda e: _cloud(e, "same.npy", np.tile([[0.5, 0.2, 2.0]], (500, 1))),
+        "error",
+        InputShapeError,
+        "identical",
+    ),
     Case("cloud_few_nan", lambda e: _nan_rows(e, "few_nan.npy", 0.05), "runs", warns="dropped"),
     Case("cloud_most_nan", lambda e: _nan_rows(e, "most_nan.npy", 0.6), "error", InputShapeError, "NaN"),
     Case("cloud_most_inf", lambda e: _nan_rows(e, "most_inf.npy", 0.5, np.inf), "error", InputShapeError, "NaN/Inf"),
     Case("cloud_behind_camera", lambda e: {"cloud": _ply(e, "behind.ply", e.arrays["cloud"] * [1, 1, -1])}, "runs"),
-    Case("cloud_millimetres", lambda e: _cloud(e, "mm.npy", _scaled(e, 1000.0)), "error", InputShapeError,
-         "divide it by 1000"),
-    Case("cloud_millimetres_small_object", lambda e: _cloud(e, "mm_small.npy", _scaled(e, 60.0)), "error",
-         InputShapeError, "divide it by 1000"),
-    Case("cloud_kilometres", lambda e: _cloud(e, "km.npy", _scaled(e, 1e-3)), "error", InputShapeError,
-         "multiply by 1000"),
+    Case(
+        "cloud_millimetres",
+        lambda e: _cloud(e, "mm.npy", _scaled(e, 1000.0)),
+        "error",
+        InputShapeError,
+        "divide it by 1000",
+    ),
+    Case(
+        "cloud_millimetres_small_object",
+        lambda e: _cloud(e, "mm_small.npy", _scaled(e, 60.0)),
+        "error",
+        InputShapeError,
+        "divide it by 1000",
+    ),
+    Case(
+        "cloud_kilometres",
+        lambda e: _cloud(e, "km.npy", _scaled(e, 1e-3)),
+        "error",
+        InputShapeError,
+        "multiply by 1000",
+    ),
     Case("cloud_2M_points", lambda e: _cloud(e, "big.npy", two_million_points()), "runs"),
     # ---- intrinsics
     Case("K_missing", lambda e: {"K": e.new("nope.txt")}, "error", InputFileError, "not found"),
-    Case("K_truncated", lambda e: {"K": (e.new("K2.txt").write_text("140 0 79.5\n0 140 79.5\n"), e.new("K2.txt"))[1]},
-         "error", InputFileError, "3x3"),
-    Case("K_not_numbers", lambda e: {"K": (e.new("Kx.txt").write_text("a b c\nd e f\ng h i\n"), e.new("Kx.txt"))[1]},
-         "error", InputFileError, "numbers"),
-    Case("K_unknown_extension", lambda e: {"K": (e.new("K.yaml").write_text("fx: 1\n"), e.new("K.yaml"))[1]},
-         "error", InputFileError, "unknown extension"),
-    Case("K_bad_json", lambda e: {"K": (e.new("K.json").write_text("{\"intrinsic_matrix\": [1, 2"),
-                                        e.new("K.json"))[1]}, "error", InputFileError, "JSON"),
+    Case(
+        "K_truncated",
+        lambda e: {"K": (e.new("K2.txt").write_text("140 0 79.5\n0 140 79.5\n"), e.new("K2.txt"))[1]},
+        "error",
+        InputFileError,
+        "3x3",
+    ),
+    Case(
+        "K_not_numbers",
+        lambda e: {"K": (e.new("Kx.txt").write_text("a b c\nd e f\ng h i\n"), e.new("Kx.txt"))[1]},
+        "error",
+        InputFileError,
+        "numbers",
+    ),
+    Case(
+        "K_unknown_extension",
+        lambda e: {"K": (e.new("K.yaml").write_text("fx: 1\n"), e.new("K.yaml"))[1]},
+        "error",
+        InputFileError,
+        "unknown extension",
+    ),
+    Case(
+        "K_bad_json",
+        lambda e: {"K": (e.new("K.json").write_text('{"intrinsic_matrix": [1, 2'), e.new("K.json"))[1]},
+        "error",
+        InputFileError,
+        "JSON",
+    ),
     Case("K_3x4", lambda e: _K(e, "K34.txt", np.c_[K0, np.zeros(3)]), "error", InputFileError, "3x3"),
-    Case("K_nan", lambda e: _K(e, "Knan.txt", np.where(np.eye(3, dtype=bool), np.nan, K0)), "error", InputFileError,
-         "NaN"),
-    Case("K_zero_focal", lambda e: _K(e, "K0.txt", np.diag([0.0, 0.0, 1.0]) + K0 * [[0, 0, 1], [0, 0, 1], [0, 0, 0]]),
-         "error", IntrinsicsError, "positive"),
-    Case("K_negative_focal", lambda e: _K(e, "Kneg.txt", K0 * [[-1, 1, 1], [1, 1, 1], [1, 1, 1]]), "error",
-         IntrinsicsError, "positive"),
-    Case("K_principal_point_far", lambda e: _K(e, "Kfar.txt", K0 + [[0, 0, 900], [0, 0, -700], [0, 0, 0]]), "error",
-         IntrinsicsError, "far outside"),
-    Case("K_normalised", lambda e: _K(e, "Knorm.txt", [[0.9, 0, 0.5], [0, 0.9, 0.5], [0, 0, 1]]), "error",
-         IntrinsicsError, "normalised"),
+    Case(
+        "K_nan",
+        lambda e: _K(e, "Knan.txt", np.where(np.eye(3, dtype=bool), np.nan, K0)),
+        "error",
+        InputFileError,
+        "NaN",
+    ),
+    Case(
+        "K_zero_focal",
+        lambda e: _K(e, "K0.txt", np.diag([0.0, 0.0, 1.0]) + K0 * [[0, 0, 1], [0, 0, 1], [0, 0, 0]]),
+        "error",
+        IntrinsicsError,
+        "positive",
+    ),
+    Case(
+        "K_negative_focal",
+        lambda e: _K(e, "Kneg.txt", K0 * [[-1, 1, 1], [1, 1, 1], [1, 1, 1]]),
+        "error",
+        IntrinsicsError,
+        "positive",
+    ),
+    Case(
+        "K_principal_point_far",
+        lambda e: _K(e, "Kfar.txt", K0 + [[0, 0, 900], [0, 0, -700], [0, 0, 0]]),
+        "error",
+        IntrinsicsError,
+        "far outside",
+    ),
+    Case(
+        "K_normalised",
+        lambda e: _K(e, "Knorm.txt", [[0.9, 0, 0.5], [0, 0.9, 0.5], [0, 0, 1]]),
+        "error",
+        IntrinsicsError,
+        "normalised",
+    ),
     Case("K_transposed", lambda e: _K(e, "Kt.txt", K0.T), "error", IntrinsicsError, "last row|transposed"),
     # ---- image contents
-    Case("image_grey", lambda e: _with_image(e, "grey.png", cv2.cvtColor(e.arrays["image"], cv2.COLOR_RGB2GRAY)),
-         "runs"),
-    Case("image_rgba", lambda e: _with_image(e, "rgba.png", np.dstack([e.arrays["image"], np.full((160, 160), 200,
-                                                                                                  np.uint8)]),
-                                             write=_write_rgb), "runs"),
-    Case("image_16bit", lambda e: _with_image(e, "rgb16.png", e.arrays["image"].astype(np.uint16) * 257,
-                                              write=_write_rgb), "runs"),
+    Case(
+        "image_grey", lambda e: _with_image(e, "grey.png", cv2.cvtColor(e.arrays["image"], cv2.COLOR_RGB2GRAY)), "runs"
+    ),
+    Case(
+        "image_rgba",
+        lambda e: _with_image(
+            e, "rgba.png", np.dstack([e.arrays["image"], np.full((160, 160), 200, np.uint8)]), write=_write_rgb
+        ),
+        "runs",
+    ),
+    Case(
+        "image_16bit",
+        lambda e: _with_image(e, "rgb16.png", e.arrays["image"].astype(np.uint16) * 257, write=_write_rgb),
+        "runs",
+    ),
     Case("image_palette", lambda e: _with_image(e, "palette.png", e.arrays["image"], write=_palette), "runs"),
-    Case("image_10x10", lambda e: {**_with_image(e, "tiny.png", e.arrays["image"][::16, ::16].copy(), write=_write_rgb),
-                                   **_K(e, "K10.txt", [[9, 0, 4.5], [0, 9, 4.5], [0, 0, 1]])}, "error",
-         InputShapeError, "too small"),
+    Case(
+        "image_10x10",
+        lambda e: {
+            **_with_image(e, "tiny.png", e.arrays["image"][::16, ::16].copy(), write=_write_rgb),
+            **_K(e, "K10.txt", [[9, 0, 4.5], [0, 9, 4.5], [0, 0, 1]]),
+        },
+        "error",
+        InputShapeError,
+        "too small",
+    ),
     Case("image_4000x4000", lambda e: _big_image(e, "big4000.jpg", 4000, 4000), "runs"),
-    Case("image_4000x3000_other_aspect", lambda e: _big_image(e, "big4000x3000.jpg", 3000, 4000), "error",
-         ImageAspectError, "crop or pad"),
+    Case(
+        "image_4000x3000_other_aspect",
+        lambda e: _big_image(e, "big4000x3000.jpg", 3000, 4000),
+        "error",
+        ImageAspectError,
+        "crop or pad",
+    ),
     Case("image_wrong_aspect", lambda e: _big_image(e, "wide.png", 160, 200), "error", ImageAspectError, "aspect"),
     # ---- depth
-    Case("depth_all_missing", lambda e: {"depth": _with_image(e, "depth0.png", np.zeros((160, 160), np.uint16))["image"]},
-         "fail", match="no valid depth"),
-    Case("depth_wrong_size", lambda e: {"depth": _with_image(e, "depth_s.png", np.full((80, 80), 1500, np.uint16))["image"]},
-         "error", InputShapeError, "depth has shape"),
+    Case(
+        "depth_all_missing",
+        lambda e: {"depth": _with_image(e, "depth0.png", np.zeros((160, 160), np.uint16))["image"]},
+        "fail",
+        match="no valid depth",
+    ),
+    Case(
+        "depth_wrong_size",
+        lambda e: {"depth": _with_image(e, "depth_s.png", np.full((80, 80), 1500, np.uint16))["image"]},
+        "error",
+        InputShapeError,
+        "depth has shape",
+    ),
     # ---- distortion
-    Case("distortion_3_coefficients", lambda e: {"dist": [0.1, 0.0, 0.0], "cli": ["--distortion", "0.1,0,0"]}, "error",
-         M23DError, "4, 5, 8, 12|distortion"),
+    Case(
+        "distortion_3_coefficients",
+        lambda e: {"dist": [0.1, 0.0, 0.0], "cli": ["--distortion", "0.1,0,0"]},
+        "error",
+        M23DError,
+        "4, 5, 8, 12|distortion",
+    ),
     # ---- models
     Case("model_missing", lambda e: {"model": e.new("nope.onnx")}, "error", InputFileError, "does not exist"),
-    Case("model_directory", lambda e: {"model": (e.new("dir.onnx").mkdir(exist_ok=True), e.new("dir.onnx"))[1]},
-         "error", InputFileError, "directory"),
-    Case("model_corrupt", lambda e: {"model": _garbage(e.new("corrupt.onnx"), 4096)}, "error", ModelFormatError,
-         "not a loadable ONNX"),
-    Case("model_truncated", lambda e: {"model": _truncate(e.model, e.new("cut.onnx"), 0.3)}, "error", ModelFormatError,
-         "not a loadable ONNX"),
-    Case("model_other_onnx", lambda e: {"model": write_identity_onnx(e.new("other.onnx"))}, "error", ModelFormatError,
-         "without m23d metadata"),
+    Case(
+        "model_directory",
+        lambda e: {"model": (e.new("dir.onnx").mkdir(exist_ok=True), e.new("dir.onnx"))[1]},
+        "error",
+        InputFileError,
+        "directory",
+    ),
+    Case(
+        "model_corrupt",
+        lambda e: {"model": _garbage(e.new("corrupt.onnx"), 4096)},
+        "error",
+        ModelFormatError,
+        "not a loadable ONNX",
+    ),
+    Case(
+        "model_truncated",
+        lambda e: {"model": _truncate(e.model, e.new("cut.onnx"), 0.3)},
+        "error",
+        ModelFormatError,
+        "not a loadable ONNX",
+    ),
+    Case(
+        "model_other_onnx",
+        lambda e: {"model": write_identity_onnx(e.new("other.onnx"))},
+        "error",
+        ModelFormatError,
+        "without m23d metadata",
+    ),
     Case("model_other_onnx_with_m23d_metadata", _other_with_m23d_meta, "error", ModelFormatError, "graph inputs"),
-    Case("model_unknown_format_version", lambda e: _model_with_meta(e, "v99.onnx", META_FORMAT="99"), "error",
-         ModelFormatError, "format version 99"),
-    Case("model_bad_config_metadata", lambda e: _model_with_meta(e, "badcfg.onnx", META_CONFIG='{"bogus": 1}'),
-         "error", ModelFormatError, "config|unknown keys"),
+    Case(
+        "model_unknown_format_version",
+        lambda e: _model_with_meta(e, "v99.onnx", META_FORMAT="99"),
+        "error",
+        ModelFormatError,
+        "format version 99",
+    ),
+    Case(
+        "model_bad_config_metadata",
+        lambda e: _model_with_meta(e, "badcfg.onnx", META_CONFIG='{"bogus": 1}'),
+        "error",
+        ModelFormatError,
+        "config|unknown keys",
+    ),
 ]
 assert len(CASES) >= 30 and len({c.id for c in CASES}) == len(CASES)
 
@@ -339,8 +534,15 @@ _BUILT: dict[str, dict] = {}
 
 def _inputs(env: Env, case: Case) -> dict:
     if case.id not in _BUILT:
-        base = {"image": env.image, "cloud": env.cloud, "K": env.K, "model": env.model, "depth": None, "dist": None,
-                "cli": []}
+        base = {
+            "image": env.image,
+            "cloud": env.cloud,
+            "K": env.K,
+            "model": env.model,
+            "depth": None,
+            "dist": None,
+            "cli": [],
+        }
         base.update(case.build(env))
         _BUILT[case.id] = base
     return _BUILT[case.id]
@@ -415,8 +617,17 @@ def test_api(case: Case, env, tiny_registrar):
 
 
 def _cli_args(inp: dict) -> list[str]:
-    args = ["register", str(inp["image"]), str(inp["cloud"]), "--intrinsics", str(inp["K"]),
-            "--model", str(inp["model"]), "--threads", "2"]
+    args = [
+        "register",
+        str(inp["image"]),
+        str(inp["cloud"]),
+        "--intrinsics",
+        str(inp["K"]),
+        "--model",
+        str(inp["model"]),
+        "--threads",
+        "2",
+    ]
     if inp["depth"] is not None:
         args += ["--depth", str(inp["depth"])]
     return args + list(inp["cli"])
@@ -431,8 +642,13 @@ def cli_shared_registrar(monkeypatch, env, tiny_registrar):
     real = registrar_module.Registrar
 
     def factory(model=None, providers=None, num_threads=None, seed=0, max_points=registrar_module.DEFAULT_MAX_POINTS):
-        if model is not None and Path(model) == env.model and seed == tiny_registrar.seed and providers is None \
-                and max_points == tiny_registrar.max_points:
+        if (
+            model is not None
+            and Path(model) == env.model
+            and seed == tiny_registrar.seed
+            and providers is None
+            and max_points == tiny_registrar.max_points
+        ):
             return tiny_registrar
         return real(model, providers=providers, num_threads=num_threads, seed=seed, max_points=max_points)
 
@@ -507,11 +723,18 @@ def test_api_arrays(name, kw, error, match, tiny_registrar, tiny_scene):
         tiny_registrar.register(**args)
 
 
-@pytest.mark.parametrize("kw,error", [
-    (dict(max_points=0), InputShapeError), (dict(max_points="many"), InputShapeError),
-    (dict(seed=-1), M23DError), (dict(seed=1.5), M23DError), (dict(num_threads=0), M23DError),
-    (dict(num_threads="2"), M23DError), (dict(providers=["NoSuchExecutionProvider"]), M23DError),
-])
+@pytest.mark.parametrize(
+    "kw,error",
+    [
+        (dict(max_points=0), InputShapeError),
+        (dict(max_points="many"), InputShapeError),
+        (dict(seed=-1), M23DError),
+        (dict(seed=1.5), M23DError),
+        (dict(num_threads=0), M23DError),
+        (dict(num_threads="2"), M23DError),
+        (dict(providers=["NoSuchExecutionProvider"]), M23DError),
+    ],
+)
 def test_registrar_arguments(kw, error, tiny_model_path):
     from m23d_infer import Registrar
 
@@ -621,8 +844,9 @@ def test_cli_subprocess(case_id, env):
     """The real `m23d register` process: exit 2, one line on stderr, no traceback."""
     inp = _inputs(env, next(c for c in CASES if c.id == case_id))
     cmd = [sys.executable, "-c", "from m23d.cli.app import main; main()", *_cli_args(inp)]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT,
-                         env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    out = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=120, cwd=ROOT, env={**os.environ, "PYTHONWARNINGS": "ignore"}
+    )
     assert out.returncode == 2, out.stderr
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in out.stderr, out.stderr

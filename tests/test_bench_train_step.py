@@ -1,4 +1,5 @@
 """bench/bench_train_step.py on the toy split: it runs steps and reports what it timed."""
+
 import json
 
 import pytest
@@ -12,8 +13,25 @@ from m23d.train.toy_data import write_box_room_split
 def test_times_forward_backward_and_optimiser(tmp_path, capsys):
     data = write_box_room_split(tmp_path / "toy", num_train=2, num_val=1, num_points=1500, seed=0)
     out = tmp_path / "steps.json"
-    assert main(["--data", str(data), "--config", "tiny", "--steps", "2", "--warmup", "1",
-                 "--threads", "1", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "--data",
+                str(data),
+                "--config",
+                "tiny",
+                "--steps",
+                "2",
+                "--warmup",
+                "1",
+                "--threads",
+                "1",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     result = json.loads(out.read_text())
     assert result["config"] == "tiny" and result["steps"] == 2 and result["load_ms"] > 0
     (row,) = result["rows"]

@@ -1,4 +1,5 @@
 """A benchmark built on top of another one's scenes (synth-v1w from synth-v1) equals a build from nothing."""
+
 from __future__ import annotations
 
 import filecmp
@@ -8,7 +9,16 @@ import numpy as np
 import pytest
 
 from m23d.data.benchmark import (
-    RECIPES, SYNTH_V1, SYNTH_V1_600, SYNTH_V1_720, SYNTH_V1W, SYNTH_V1X, SYNTH_V1Y, SYNTH_V1Z, BenchmarkRecipe, build_benchmark,
+    RECIPES,
+    SYNTH_V1,
+    SYNTH_V1_600,
+    SYNTH_V1_720,
+    SYNTH_V1W,
+    SYNTH_V1X,
+    SYNTH_V1Y,
+    SYNTH_V1Z,
+    BenchmarkRecipe,
+    build_benchmark,
     describe_recipes,
 )
 from m23d_infer.dataset import read_metadata
@@ -30,13 +40,21 @@ def _same_rows(x: list[dict], y: list[dict]) -> bool:
     )
 
 
-@pytest.mark.parametrize("wide, factor", [(SYNTH_V1W, 3), (SYNTH_V1X, 6), (SYNTH_V1Y, 9), (SYNTH_V1Z, 12), (SYNTH_V1_600, 15),
-                                         (SYNTH_V1_720, 18)])
+@pytest.mark.parametrize(
+    "wide, factor",
+    [(SYNTH_V1W, 3), (SYNTH_V1X, 6), (SYNTH_V1Y, 9), (SYNTH_V1Z, 12), (SYNTH_V1_600, 15), (SYNTH_V1_720, 18)],
+)
 def test_wider_recipes_share_synth_v1s_scenes(wide, factor):
     a, b = SYNTH_V1.scene_list(), wide.scene_list()
-    assert RECIPES == {"synth-v1": SYNTH_V1, "synth-v1w": SYNTH_V1W, "synth-v1x": SYNTH_V1X, "synth-v1y": SYNTH_V1Y,
-                       "synth-v1z": SYNTH_V1Z, "synth-v1-600": SYNTH_V1_600,
-                       "synth-v1-720": SYNTH_V1_720}
+    assert RECIPES == {
+        "synth-v1": SYNTH_V1,
+        "synth-v1w": SYNTH_V1W,
+        "synth-v1x": SYNTH_V1X,
+        "synth-v1y": SYNTH_V1Y,
+        "synth-v1z": SYNTH_V1Z,
+        "synth-v1-600": SYNTH_V1_600,
+        "synth-v1-720": SYNTH_V1_720,
+    }
     assert wide.scenes == (factor * SYNTH_V1.scenes[0],) + SYNTH_V1.scenes[1:]
     assert set(a) <= set(b)  # same names, seeds and splits: val/test identical, train extended
     assert [s for s in b if s[0] != "train"] == [s for s in a if s[0] != "train"]
@@ -94,7 +112,8 @@ def test_cli_names_the_recipes(tmp_path):
 
     res = CliRunner().invoke(app, ["data", "synth-v1", str(tmp_path / "b"), "--recipe", "synth-v9", "--quiet"])
     assert res.exit_code == 2
-    assert "unknown recipe 'synth-v9'" in res.output and "synth-v1w" in res.output
-    res = CliRunner().invoke(app, ["data", "synth-v1", str(tmp_path / "b"), "--recipe", "synth-v1w",
-                                   "--reuse", str(tmp_path), "--quiet"])
+    assert "'synth-v9' is not one of" in res.output and "synth-v1w" in res.output
+    res = CliRunner().invoke(
+        app, ["data", "synth-v1", str(tmp_path / "b"), "--recipe", "synth-v1w", "--reuse", str(tmp_path), "--quiet"]
+    )
     assert res.exit_code == 2 and "not a benchmark build" in res.output

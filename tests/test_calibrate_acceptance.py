@@ -1,4 +1,5 @@
 """The logic of bench/calibrate_acceptance.py on synthetic records (no trained model needed)."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -11,16 +12,29 @@ import numpy as np
 import pytest
 
 _spec = importlib.util.spec_from_file_location(
-    "calibrate_acceptance", Path(__file__).parents[1] / "bench" / "calibrate_acceptance.py")
+    "calibrate_acceptance", Path(__file__).parents[1] / "bench" / "calibrate_acceptance.py"
+)
 cal = importlib.util.module_from_spec(_spec)
 sys.modules[_spec.name] = cal  # dataclasses look their module up
 _spec.loader.exec_module(cal)
 
 
 def rec(kind="matched", scene="a", inl=50, n=100, cov=0.5, rmse=0.02, found=True):
-    return {"split": "val", "kind": kind, "scene": scene, "cloud_scene": scene, "image_file": "", "cloud_file": "",
-            "pose_found": found, "num_correspondences": n, "num_inliers": inl, "inlier_ratio": inl / n if n else 0.0,
-            "coverage": cov, "rmse": rmse if kind == "matched" else math.inf, "reason": ""}
+    return {
+        "split": "val",
+        "kind": kind,
+        "scene": scene,
+        "cloud_scene": scene,
+        "image_file": "",
+        "cloud_file": "",
+        "pose_found": found,
+        "num_correspondences": n,
+        "num_inliers": inl,
+        "inlier_ratio": inl / n if n else 0.0,
+        "coverage": cov,
+        "rmse": rmse if kind == "matched" else math.inf,
+        "reason": "",
+    }
 
 
 def synthetic_records(seed=0, n_real=200, n_mism=200):
@@ -43,9 +57,9 @@ def synthetic_records(seed=0, n_real=200, n_mism=200):
 
 def test_rule_evaluation_by_hand():
     records = [
-        rec(scene="a", inl=40, n=100, cov=0.5, rmse=0.01),   # right, accepted by both rules below
-        rec(scene="a", inl=8, n=100, cov=0.1, rmse=0.05),    # right, lost by the strict rule
-        rec(scene="b", inl=30, n=100, cov=0.3, rmse=0.5),    # wrong pose, accepted by both
+        rec(scene="a", inl=40, n=100, cov=0.5, rmse=0.01),  # right, accepted by both rules below
+        rec(scene="a", inl=8, n=100, cov=0.1, rmse=0.05),  # right, lost by the strict rule
+        rec(scene="b", inl=30, n=100, cov=0.3, rmse=0.5),  # wrong pose, accepted by both
         rec(scene="b", inl=0, n=0, cov=0.0, rmse=math.inf, found=False),
         rec("mismatched", "a", inl=10, n=100, cov=0.2),
         rec("mismatched", "b", inl=35, n=100, cov=0.4),
@@ -115,17 +129,30 @@ def test_mismatch_partners():
 def test_collect_with_fake_registrar():
     def load(entry, root, cache):
         s = entry["scene_name"]
-        return SimpleNamespace(image=np.zeros((4, 4, 3), np.uint8), depth=np.ones((4, 4), np.float32),
-                               cloud=np.full((10, 3), 1.0 if s == "a" else 5.0), K=np.eye(3), T_cam_from_cloud=np.eye(4),
-                               scene_name=s, image_file=f"{s}.png", cloud_file=f"{s}.npy")
+        return SimpleNamespace(
+            image=np.zeros((4, 4, 3), np.uint8),
+            depth=np.ones((4, 4), np.float32),
+            cloud=np.full((10, 3), 1.0 if s == "a" else 5.0),
+            K=np.eye(3),
+            T_cam_from_cloud=np.eye(4),
+            scene_name=s,
+            image_file=f"{s}.png",
+            cloud_file=f"{s}.npy",
+        )
 
     class Fake:
         def register(self, image, cloud, K, depth=None):
             ok = cloud[0, 0] == 1.0  # "recognises" scene a's cloud only
             T = np.eye(4)
             T[0, 3] = 0.01 if ok else 2.0
-            return SimpleNamespace(success=True, T_cam_from_cloud=T, num_correspondences=100,
-                                   num_inliers=60 if ok else 9, inlier_coverage=0.5 if ok else 0.1, reason="")
+            return SimpleNamespace(
+                success=True,
+                T_cam_from_cloud=T,
+                num_correspondences=100,
+                num_inliers=60 if ok else 9,
+                inlier_coverage=0.5 if ok else 0.1,
+                reason="",
+            )
 
     entries = [{"scene_name": s} for s in ("a", "b", "a")]
     records = cal.collect(entries, ".", Fake(), "val", mismatched_per_pair=1, load=load, log=lambda s: None)

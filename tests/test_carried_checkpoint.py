@@ -1,5 +1,6 @@
 """The training state carried between sessions (checkpoints/README.md): it must resume, and its committed
 log must reach exactly the step it holds, so that the next session continues the run and loses nothing."""
+
 import gzip
 import json
 from pathlib import Path
@@ -11,7 +12,11 @@ torch = pytest.importorskip("torch")
 from m23d.models import load_checkpoint
 from m23d.train.config import TrainConfig
 from m23d.train.trainer import (
-    TRAIN_STATE_VERSION, _check_same_network, make_optimizer, make_scheduler, restore_training_state,
+    TRAIN_STATE_VERSION,
+    _check_same_network,
+    make_optimizer,
+    make_scheduler,
+    restore_training_state,
 )
 from m23d.train.wrapper import M23DTrainModel
 from m23d_infer.config import get_config
@@ -25,8 +30,11 @@ def _carried_path(run: str) -> Path:
     return ROOT / "checkpoints" / f"{run}-last.pt"
 
 
-@pytest.fixture(scope="module", params=[r for r in RUNS if _carried_path(r).is_file()] or
-                [pytest.param(None, marks=pytest.mark.skip(reason="no training state is carried"))])
+@pytest.fixture(
+    scope="module",
+    params=[r for r in RUNS if _carried_path(r).is_file()]
+    or [pytest.param(None, marks=pytest.mark.skip(reason="no training state is carried"))],
+)
 def run(request):
     return request.param
 
@@ -50,7 +58,7 @@ def test_carried_state_resumes_into_a_fresh_lite_model(carried):
     # the lean copy carries no Adam moments (they start again); the lr is the schedule's after the completed epochs
     assert len(opt.state) == 0
     assert sched.last_epoch == prog.epoch
-    assert opt.param_groups[0]["lr"] == pytest.approx(tcfg.lr * tcfg.lr_decay ** prog.epoch)
+    assert opt.param_groups[0]["lr"] == pytest.approx(tcfg.lr * tcfg.lr_decay**prog.epoch)
     assert carried.provenance["steps"] == prog.step
 
 

@@ -1,4 +1,5 @@
 """`m23d register` and `m23d info` end to end on a random-initialised model: well-formed output."""
+
 import json
 
 import cv2
@@ -22,8 +23,22 @@ def _write_inputs(tmp_path, scene):
 def test_register_prints_well_formed_json_and_writes_files(tmp_path, tiny_model_path, tiny_scene):
     img, cloud, K = _write_inputs(tmp_path, tiny_scene)
     out_json, overlay = tmp_path / "r.json", tmp_path / "overlay.png"
-    res = CliRunner().invoke(app, ["register", str(img), str(cloud), "--intrinsics", str(K), "--model",
-                                   str(tiny_model_path), "--json", str(out_json), "--overlay", str(overlay)])
+    res = CliRunner().invoke(
+        app,
+        [
+            "register",
+            str(img),
+            str(cloud),
+            "--intrinsics",
+            str(K),
+            "--model",
+            str(tiny_model_path),
+            "--json",
+            str(out_json),
+            "--overlay",
+            str(overlay),
+        ],
+    )
     assert res.exit_code in (0, 1), res.output  # 1 = no trustworthy pose (random weights)
     printed = json.loads(res.stdout)
     assert KEYS <= set(printed) and printed == json.loads(out_json.read_text())
@@ -39,7 +54,7 @@ def test_register_prints_well_formed_json_and_writes_files(tmp_path, tiny_model_
 
 
 def test_info_prints_the_metadata(tiny_model_path):
-    res = CliRunner().invoke(app, ["info", str(tiny_model_path)])
+    res = CliRunner().invoke(app, ["info", str(tiny_model_path), "--json"])
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     assert info["config"]["name"] == "tiny" and len(info["neighbor_limits"]) == 4
@@ -48,8 +63,20 @@ def test_info_prints_the_metadata(tiny_model_path):
 def test_register_refuses_an_overlay_it_cannot_write_before_registering(tmp_path, tiny_model_path, tiny_scene):
     img, cloud, K = _write_inputs(tmp_path, tiny_scene)
     for name in ("overlay.foo", "overlay"):
-        res = CliRunner().invoke(app, ["register", str(img), str(cloud), "--intrinsics", str(K), "--model",
-                                       str(tiny_model_path), "--overlay", str(tmp_path / name)])
+        res = CliRunner().invoke(
+            app,
+            [
+                "register",
+                str(img),
+                str(cloud),
+                "--intrinsics",
+                str(K),
+                "--model",
+                str(tiny_model_path),
+                "--overlay",
+                str(tmp_path / name),
+            ],
+        )
         assert res.exit_code == 2 and "--overlay" in res.stderr and res.stdout == "", res.output
 
 
@@ -59,7 +86,15 @@ def test_register_refuses_a_camera_json_of_another_image_size(tmp_path, tiny_mod
     h, w = tiny_scene[0].shape[:2]
     camera = {"width": 2 * w, "height": 2 * h, "intrinsic_matrix": list(K.T.reshape(-1))}
     (tmp_path / "camera.json").write_text(json.dumps(camera))
-    args = ["register", str(img), str(cloud), "--intrinsics", str(tmp_path / "camera.json"), "--model", str(tiny_model_path)]
+    args = [
+        "register",
+        str(img),
+        str(cloud),
+        "--intrinsics",
+        str(tmp_path / "camera.json"),
+        "--model",
+        str(tiny_model_path),
+    ]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 2 and f"{2 * w}x{2 * h} image" in res.stderr, res.output
     camera.update(width=w, height=h)  # its own size: runs

@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from m23d_infer.config import MatcherConfig, PRESETS, get_config
+from m23d_infer.config import PRESETS, MatcherConfig, get_config
 from m23d_infer.errors import ConfigError
 
 
@@ -82,5 +82,7 @@ def test_matching_settings_accept_numpy_numbers_and_the_edges():
 
     from m23d_infer.config import MatchingConfig
 
-    cfg = MatchingConfig(coarse_topk=np.int64(2), fine_min_score=np.float32(0.0), refine_radius_px=0, min_inlier_ratio=1.0)
+    cfg = MatchingConfig(
+        coarse_topk=np.int64(2), fine_min_score=np.float32(0.0), refine_radius_px=0, min_inlier_ratio=1.0
+    )
     assert cfg.coarse_topk == 2 and cfg.refine_radius_px == 0

@@ -1,4 +1,5 @@
 """The 2D3D-MATR metadata reader (runtime side, no torch)."""
+
 import os
 import pickle
 
@@ -7,7 +8,13 @@ import numpy as np
 import pytest
 
 from m23d_infer.dataset import (
-    METADATA_KEYS, check_files, load_pair, metadata_root, read_depth, read_metadata, write_metadata,
+    METADATA_KEYS,
+    check_files,
+    load_pair,
+    metadata_root,
+    read_depth,
+    read_metadata,
+    write_metadata,
 )
 from m23d_infer.errors import DataError, InputFileError
 
@@ -15,9 +22,14 @@ from m23d_infer.errors import DataError, InputFileError
 def _entry(i=0, scene="chess"):
     T = np.eye(4)
     T[:3, 3] = [0.1 * i, 0.2, 0.3]
-    return {"scene_name": scene, "image_file": f"{scene}/seq-01/frame-{i:06d}.color.png",
-            "depth_file": f"{scene}/seq-01/frame-{i:06d}.depth.png", "cloud_file": f"{scene}/seq-01/fragment-000.npy",
-            "overlap": 0.5 + 0.01 * i, "cloud_to_image": T}
+    return {
+        "scene_name": scene,
+        "image_file": f"{scene}/seq-01/frame-{i:06d}.color.png",
+        "depth_file": f"{scene}/seq-01/frame-{i:06d}.depth.png",
+        "cloud_file": f"{scene}/seq-01/fragment-000.npy",
+        "overlap": 0.5 + 0.01 * i,
+        "cloud_to_image": T,
+    }
 
 
 def _make_root(root, entries, H=6, W=8):
@@ -80,9 +92,11 @@ def test_bad_metadata(tmp_path):
         pickle.dump([e], f)
     with pytest.raises(DataError, match="cloud_to_image"):
         read_metadata(tmp_path / "keys.pkl")
-    for key, value, match in (("overlap", None, "overlap must be a number"),
-                              ("cloud_to_image", "eye", "4x4 matrix"),
-                              ("cloud_to_image", [[1, 0], [0, 1, 0]], "4x4 matrix")):
+    for key, value, match in (
+        ("overlap", None, "overlap must be a number"),
+        ("cloud_to_image", "eye", "4x4 matrix"),
+        ("cloud_to_image", [[1, 0], [0, 1, 0]], "4x4 matrix"),
+    ):
         with open(tmp_path / "values.pkl", "wb") as f:
             pickle.dump([{**_entry(), key: value}], f)
         with pytest.raises(DataError, match=match):
@@ -103,7 +117,9 @@ def test_load_pair(tmp_path):
     _make_root(tmp_path, entries)
     cache = {}
     p = load_pair(entries[1], tmp_path, cache)
-    assert p.image.shape == (6, 8, 3) and p.image.dtype == np.uint8 and p.image[0, 0, 0] == 200 and p.image[0, 0, 2] == 0
+    assert (
+        p.image.shape == (6, 8, 3) and p.image.dtype == np.uint8 and p.image[0, 0, 0] == 200 and p.image[0, 0, 2] == 0
+    )
     assert p.depth.dtype == np.float32 and p.depth[2, 2] == pytest.approx(1.5)
     assert p.depth[0, 0] == 0 and p.depth[0, 1] == 0  # 65535 and 0 mean no depth
     assert p.cloud.shape == (50, 3) and p.cloud.dtype == np.float64

@@ -1,5 +1,6 @@
 """bench/eval_realdata.py without a frame: a one-line message and the FRAME_MISSING exit status that
 scripts/evaluate_run.sh reads as "skip this step" (any other failure stops the script)."""
+
 import pytest
 
 from m23d.bench.eval_realdata import FRAME_MISSING, main

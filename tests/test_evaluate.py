@@ -1,4 +1,5 @@
 """evaluate() end to end on a tiny synthetic split, with stub registrars (the metric plumbing)."""
+
 import json
 from dataclasses import dataclass, field
 
@@ -92,8 +93,12 @@ def test_evaluate_failures(split):
     rep = evaluate(split, StubRegistrar(split, far), progress=False, use_depth=True)
     assert rep.mean.rr == 0.0 and rep.mean.ir == pytest.approx(1.0) and np.isnan(rep.mean.rre_deg)
     assert "-" in rep.table()
+    accepted = [p for p in rep.pairs if p.registrar_success]  # poses 0.5 m off: every accepted one is wrong
+    assert accepted
+    assert rep.acceptance() == {"pairs": len(rep.pairs), "accepted": len(accepted), "accepted_wrong": len(accepted)}
     rep = evaluate(split, StubRegistrar(split, mode="identity-failure"), progress=False)
     assert rep.mean.rr == 0.0 and all(p.T_est is None and p.registrar_success is False for p in rep.pairs)
+    assert rep.acceptance()["accepted"] == 0 and rep.summary_dict()["acceptance"]["accepted_wrong"] == 0
     rep = evaluate(split, StubRegistrar(split, mode="raise"), progress=False, limit=1)
     assert len(rep.pairs) == 1 and not rep.pairs[0].registered and "stub refuses" in rep.pairs[0].reason
 
@@ -176,8 +181,9 @@ def test_evaluate_end_to_end_with_a_real_registrar(tmp_path, tiny_registrar):
     recipe = BenchmarkRecipe(name="eval-e2e", scenes=(0, 0, 1), frames_per_sequence=50, height=160, width=160)
     info = build_benchmark(tmp_path / "b", recipe, progress=False)
     assert info["pairs"]["test"] >= 1
-    report = evaluate(tmp_path / "b" / "metadata" / "test.pkl", tiny_registrar, out_json=tmp_path / "r.json",
-                      progress=False)
+    report = evaluate(
+        tmp_path / "b" / "metadata" / "test.pkl", tiny_registrar, out_json=tmp_path / "r.json", progress=False
+    )
     assert len(report.pairs) == info["pairs"]["test"]
     assert 0.0 <= report.mean.ir <= 1.0 and 0.0 <= report.mean.rr <= 1.0
     assert "Registration Recall" in report.table() and json.loads((tmp_path / "r.json").read_text())["pairs"]

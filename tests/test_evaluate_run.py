@@ -1,5 +1,6 @@
-"""scripts/evaluate_run.sh end to end on a random tiny checkpoint and a toy split: every record the README
-cites is written under the checkpoint's step, and the models it evaluates carry the settings it says."""
+"""scripts/evaluate_run.sh end to end on a random tiny checkpoint and a toy split: every record the docs
+cite is written under the checkpoint's step, and the models it evaluates carry the settings it says."""
+
 import dataclasses
 import json
 import os
@@ -22,8 +23,12 @@ STEPS = 7
 
 def _run(*args, env=None):
     path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])  # this venv's m23d
-    return subprocess.run(["bash", str(SCRIPT), *map(str, args)], capture_output=True, text=True,
-                          env={**os.environ, "PATH": path, **(env or {})})
+    return subprocess.run(
+        ["bash", str(SCRIPT), *map(str, args)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PATH": path, **(env or {})},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -38,13 +43,21 @@ def evaluated(make_tiny_checkpoint, tmp_path_factory):
     return proc, records, models
 
 
+@pytest.mark.slow
 def test_writes_every_record_named_by_the_step(evaluated):
     proc, records, models = evaluated
     assert proc.returncode == 0, proc.stderr
     S = STEPS
-    names = {f"calibrate_acceptance-{S}-every1.txt", f"test-{S}-refine.json", f"test-{S}.json", f"sample-{S}.json",
-             f"generalisation-{S}.json", f"generalisation-{S}.txt", f"generalisation-{S}-toy.json",
-             f"generalisation-{S}-toy.txt"}
+    names = {
+        f"calibrate_acceptance-{S}-every1.txt",
+        f"test-{S}-refine.json",
+        f"test-{S}.json",
+        f"sample-{S}.json",
+        f"generalisation-{S}.json",
+        f"generalisation-{S}.txt",
+        f"generalisation-{S}-toy.json",
+        f"generalisation-{S}-toy.txt",
+    }
     if "skipped the real TUM frame" not in proc.stdout:  # bench/eval_realdata.py found the frame
         names.add(f"realdata_tum-{S}-refine.txt")
     assert {p.name for p in records.iterdir()} == names
@@ -58,6 +71,7 @@ def test_writes_every_record_named_by_the_step(evaluated):
     assert (models / f"overlay-{S}.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_evaluated_models_carry_the_calibrated_rule_and_the_pnp_only_setting(evaluated):
     proc, records, models = evaluated
     assert proc.returncode == 0, proc.stderr
@@ -65,8 +79,11 @@ def test_evaluated_models_carry_the_calibrated_rule_and_the_pnp_only_setting(eva
     calibrated = Registrar(models / f"m23d-{STEPS}.onnx").config.matching
     pnp_only = Registrar(models / f"m23d-{STEPS}-pnponly.onnx").config.matching
     # the rule the calibration chose, as it printed it, is the one the evaluated model carries
-    chosen = next(line for line in (records / f"calibrate_acceptance-{STEPS}-every1.txt").read_text().splitlines()
-                  if line.startswith("chosen:"))
+    chosen = next(
+        line
+        for line in (records / f"calibrate_acceptance-{STEPS}-every1.txt").read_text().splitlines()
+        if line.startswith("chosen:")
+    )
     c = calibrated
     assert f"inl>={c.min_inliers} ratio>={c.min_inlier_ratio:g} cov>={c.min_inlier_coverage:.3g}" in chosen
     assert calibrated.refine_radius_px == exported.refine_radius_px > 0

@@ -1,4 +1,5 @@
 """ONNX export: ORT vs PyTorch at two image sizes and two cloud sizes, metadata, errors, CLI."""
+
 import json
 
 import numpy as np
@@ -8,14 +9,14 @@ import torch
 onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
-from m23d_infer import graph_io
-from m23d_infer.config import FORMAT_VERSION, MatcherConfig, small_config, tiny_config
-from m23d_infer.errors import ConfigError, ExportError
-from m23d_infer.graph import read_model_info
 from foreign_onnx import write_identity_onnx
 
 from m23d.export import VerifyCase, build_metadata, export_checkpoint, export_matcher, relative_error
 from m23d.models import build_matcher, save_checkpoint
+from m23d_infer import graph_io
+from m23d_infer.config import FORMAT_VERSION, MatcherConfig, small_config, tiny_config
+from m23d_infer.errors import ConfigError, ExportError
+from m23d_infer.graph import read_model_info
 
 SMALL_LIMITS = (20, 26, 29, 33)  # what calibration gives on the synthetic 4k cloud
 
@@ -32,6 +33,7 @@ def small_export(tmp_path_factory):
     return cfg, report
 
 
+@pytest.mark.slow  # both tests of the `small` export: its fixture alone takes over 20 s
 def test_small_model_matches_pytorch_at_two_sizes(small_export):
     cfg, report = small_export
     assert report.path.is_file() and report.verified
@@ -46,6 +48,7 @@ def test_small_model_matches_pytorch_at_two_sizes(small_export):
     assert "worst relative error per output" in report.table()
 
 
+@pytest.mark.slow
 def test_metadata_is_readable_by_the_runtime(small_export):
     cfg, report = small_export
     info = read_model_info(report.path)
@@ -144,8 +147,20 @@ def test_cli_export_stores_matching_settings(tiny_ckpt, tmp_path):
     app.command("noop")(lambda: None)
     runner = CliRunner()
     out = tmp_path / "tuned.onnx"
-    res = runner.invoke(app, ["export", str(tiny_ckpt), "-o", str(out), "--no-verify",
-                              "--set", "fine_topk=2", "--set", "pnp_reprojection_px=6.5"])
+    res = runner.invoke(
+        app,
+        [
+            "export",
+            str(tiny_ckpt),
+            "-o",
+            str(out),
+            "--no-verify",
+            "--set",
+            "fine_topk=2",
+            "--set",
+            "pnp_reprojection_px=6.5",
+        ],
+    )
     assert res.exit_code == 0, res.output
     info = read_model_info(out)
     base = tiny_config().matching
@@ -153,8 +168,11 @@ def test_cli_export_stores_matching_settings(tiny_ckpt, tmp_path):
     assert info.config.matching.coarse_topk == base.coarse_topk  # the others are the checkpoint's
     assert info.provenance["matching_overrides"] == {"fine_topk": 2, "pnp_reprojection_px": 6.5}
     assert info.provenance["checkpoint"] == str(tiny_ckpt)  # the path, not a bare "last.pt"
-    for bad, message in ((["--set", "fine_top=2"], "FIELD=VALUE"), (["--set", "fine_topk=1,2"], "one value"),
-                         (["--set", "fine_topk=x"], "int values")):
+    for bad, message in (
+        (["--set", "fine_top=2"], "FIELD=VALUE"),
+        (["--set", "fine_topk=1,2"], "one value"),
+        (["--set", "fine_topk=x"], "int values"),
+    ):
         res = runner.invoke(app, ["export", str(tiny_ckpt), "-o", str(tmp_path / "bad.onnx"), "--no-verify", *bad])
         assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, res.output
         assert not (tmp_path / "bad.onnx").exists()
@@ -204,8 +222,9 @@ def test_export_refuses_outputs_that_would_lose_a_file(tiny_ckpt, tmp_path):
 def test_a_checkpoint_whose_config_cannot_be_built_is_a_config_error(tmp_path):
     from m23d.models.checkpoint import load_checkpoint
 
-    data = torch.load(save_checkpoint(tmp_path / "t.pt", build_matcher(tiny_config()), (16, 20, 24, 28)),
-                      weights_only=True)
+    data = torch.load(
+        save_checkpoint(tmp_path / "t.pt", build_matcher(tiny_config()), (16, 20, 24, 28)), weights_only=True
+    )
     data["config"]["image"]["stem_dim"] = "8"  # a hand edit: a string where an int goes
     torch.save(data, tmp_path / "edited.pt")
     with pytest.raises(ConfigError, match="can be built"):
@@ -237,8 +256,11 @@ def test_identity_of_initializer_is_inlined():
     w = numpy_helper.from_array(np.ones(2, np.float32), "w")
     nodes = [helper.make_node("Identity", ["w"], ["w2"]), helper.make_node("Add", ["x", "w2"], ["y"])]
     graph = helper.make_graph(
-        nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2])], [w],
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2])],
+        [w],
     )
     assert inline_initializer_identities(graph) == 1
     assert [n.op_type for n in graph.node] == ["Add"] and list(graph.node[0].input) == ["x", "w"]

@@ -1,4 +1,4 @@
-"""Property-based fuzzing of the preprocessing and of ``Registrar.register`` (issue 7, part 3).
+"""Property-based fuzzing of the preprocessing and of ``Registrar.register``.
 
 Properties: only the library's own exceptions (``M23DError`` subclasses) escape, and every
 output is well-formed; a Registration marked ``success`` has no NaN/Inf anywhere.
@@ -11,6 +11,7 @@ that for ``register``). A longer run::
 ``M23D_FUZZ_SEED=<int>`` replays one derandomised run (hypothesis prints a failing example's
 reproduction anyway).
 """
+
 from __future__ import annotations
 
 import os
@@ -45,8 +46,12 @@ def fuzz(examples: int = EXAMPLES):
         fn = settings(
             max_examples=examples,
             deadline=None,
-            suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much,
-                                   HealthCheck.function_scoped_fixture],
+            suppress_health_check=[
+                HealthCheck.too_slow,
+                HealthCheck.data_too_large,
+                HealthCheck.filter_too_much,
+                HealthCheck.function_scoped_fixture,
+            ],
             derandomize=_SEED is not None,
         )(fn)
         return seed(int(_SEED))(fn) if _SEED is not None else fn
@@ -70,8 +75,18 @@ def _quiet(fn, *args, **kwargs):
 
 
 # --------------------------------------------------------------------------- strategies
-special = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-30, 1e30, 1e12, -1e12])
-coordinate = st.one_of(st.floats(-50, 50, allow_nan=False, width=32), special)
+SPECIAL_VALUES = (np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-30, 1e30, 1e12, -1e12)
+special = st.sampled_from(SPECIAL_VALUES)
+
+
+def special_as(dtype) -> st.SearchStrategy[float]:
+    """The special values rounded to ``dtype``: hypothesis (>= 6.1xx) rejects array elements that
+    the array's dtype cannot hold exactly, e.g. 1e-30 for float32."""
+    return st.sampled_from([float(np.asarray(v, dtype=dtype)) for v in SPECIAL_VALUES])
+
+
+def coordinate(dtype) -> st.SearchStrategy[float]:
+    return st.one_of(st.floats(-50, 50, allow_nan=False, width=32), special_as(dtype))
 
 
 @st.composite
@@ -84,7 +99,7 @@ def clouds(draw, max_rows: int = 60):
     elif dtype == np.float16:
         elems = st.floats(-100, 100, width=16)
     else:
-        elems = coordinate
+        elems = coordinate(dtype)
     shape = draw(st.sampled_from([(rows, cols), (rows, cols), (rows,), (rows, cols, 1)]))
     return draw(hnp.arrays(dtype, shape, elements=elems))
 
@@ -111,8 +126,13 @@ def finite_points(draw, min_rows: int = 1, max_rows: int = 300):
 @st.composite
 def intrinsics(draw):
     if draw(st.booleans()):
-        return draw(hnp.arrays(np.float64, draw(st.sampled_from([(3, 3), (3, 3), (2, 2), (3, 4), (9,)])),
-                               elements=st.one_of(st.floats(-1e4, 1e4, allow_nan=False), special)))
+        return draw(
+            hnp.arrays(
+                np.float64,
+                draw(st.sampled_from([(3, 3), (3, 3), (2, 2), (3, 4), (9,)])),
+                elements=st.one_of(st.floats(-1e4, 1e4, allow_nan=False), special),
+            )
+        )
     f = draw(st.floats(-10, 2000))
     fy = draw(st.one_of(st.just(f), st.floats(-10, 2000)))
     cx, cy = draw(st.floats(-300, 500)), draw(st.floats(-300, 500))
@@ -280,8 +300,17 @@ def register_inputs(draw):
         depth = draw(st.sampled_from([0.0, 1.5, np.nan, 10.0])) * np.ones(s, np.float32)
     dist = None
     if draw(st.integers(0, 5)) == 0:
-        dist = draw(st.sampled_from([np.zeros(5), np.array([0.1, -0.05, 0, 0]), np.zeros(3), np.full(5, np.nan),
-                                     np.array([50.0, 50.0, 0, 0, 0])]))
+        dist = draw(
+            st.sampled_from(
+                [
+                    np.zeros(5),
+                    np.array([0.1, -0.05, 0, 0]),
+                    np.zeros(3),
+                    np.full(5, np.nan),
+                    np.array([50.0, 50.0, 0, 0, 0]),
+                ]
+            )
+        )
     return image, cloud, K, depth, dist
 
 
@@ -290,8 +319,15 @@ def register_inputs(draw):
 def test_register(tiny_registrar, args):
     image, cloud, K, depth, dist = args
     reg = _quiet(tiny_registrar.register, image, cloud, K, depth=depth, dist=dist)
-    hypothesis.event("error" if reg is None else "success" if reg.success else
-                     "matched, rejected" if reg.num_correspondences else f"failed before matching: {reg.reason[:30]}")
+    hypothesis.event(
+        "error"
+        if reg is None
+        else "success"
+        if reg.success
+        else "matched, rejected"
+        if reg.num_correspondences
+        else f"failed before matching: {reg.reason[:30]}"
+    )
     if reg is None:
         return
     T = reg.T_cam_from_cloud

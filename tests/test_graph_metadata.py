@@ -1,4 +1,5 @@
 """The runtime refuses ONNX files that are not m23d models, with a message that says why."""
+
 import json
 
 import pytest

@@ -1,11 +1,19 @@
-"""Every metric against a hand-computed example (DESIGN §7)."""
+"""Every metric against a hand-computed example (docs/DESIGN.md §7)."""
+
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from m23d_infer.metrics import (
-    MetricConfig, PairMetrics, aggregate, backproject_pixels, inlier_ratio, pair_metrics, rmse, rotation_error_deg,
+    MetricConfig,
+    PairMetrics,
+    aggregate,
+    backproject_pixels,
+    inlier_ratio,
+    pair_metrics,
+    rmse,
+    rotation_error_deg,
     translation_error,
 )
 
@@ -68,7 +76,9 @@ def test_pair_metrics_registration_rule():
     pix = np.array([[1.5, 1.5], [6.5, 1.5], [1.5, 6.5], [6.5, 6.5]]) - 0.5  # depth lookups land in the image
     T_gt = np.eye(4)
     good = pair_metrics(pix, cloud, _T(t=(0.05, 0, 0)), T_gt, cloud, depth, K)
-    assert good.registered and good.rmse == pytest.approx(0.05) and good.rte_m == pytest.approx(0.05) and good.rre_deg == 0
+    assert (
+        good.registered and good.rmse == pytest.approx(0.05) and good.rte_m == pytest.approx(0.05) and good.rre_deg == 0
+    )
     off = pair_metrics(pix, cloud, _T(t=(0.1, 0, 0)), T_gt, cloud, depth, K)
     assert not off.registered  # RMSE = 0.1 is not < 0.1
     few = pair_metrics(pix[:3], cloud[:3], T_gt, T_gt, cloud, depth, K)
@@ -77,7 +87,12 @@ def test_pair_metrics_registration_rule():
     assert not none.registered and np.isnan(none.rre_deg)
     # FMR threshold is inclusive (IR >= 0.1)
     cfg = MetricConfig()
-    assert cfg.fmr_threshold == 0.1 and cfg.inlier_threshold == 0.05 and cfg.rmse_threshold == 0.1 and cfg.min_correspondences == 4
+    assert (
+        cfg.fmr_threshold == 0.1
+        and cfg.inlier_threshold == 0.05
+        and cfg.rmse_threshold == 0.1
+        and cfg.min_correspondences == 4
+    )
     pix10 = np.tile([[1.0, 1.0]], (10, 1))
     pts10 = np.tile(backproject_pixels(pix10[:1], [2.0], K), (10, 1))
     pts10[1:] += 1.0  # 1 of 10 inliers
@@ -85,7 +100,9 @@ def test_pair_metrics_registration_rule():
 
 
 def test_aggregate_per_scene_then_mean():
-    m = lambda ir, reg, rre, rte: PairMetrics(10, ir, ir >= 0.1, 0.01 if reg else 1.0, reg, rre, rte)
+    def m(ir, reg, rre, rte):
+        return PairMetrics(10, ir, ir >= 0.1, 0.01 if reg else 1.0, reg, rre, rte)
+
     scenes = ["a", "a", "b"]
     per, mean = aggregate(scenes, [m(0.2, True, 1.0, 0.02), m(0.0, False, 50.0, 2.0), m(0.6, True, 3.0, 0.04)])
     assert per["a"].ir == pytest.approx(0.1) and per["a"].fmr == 0.5 and per["a"].rr == 0.5

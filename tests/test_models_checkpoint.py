@@ -1,14 +1,14 @@
 """Checkpoint round trip and the errors of load_checkpoint."""
+
 from fractions import Fraction
 
 import pytest
 import torch
 
-from m23d_infer.config import FORMAT_VERSION, small_config, tiny_config
-from m23d_infer.errors import ConfigError, InputFileError, ModelFormatError
-
 from m23d.models import CHECKPOINT_FORMAT, build_matcher, load_checkpoint, save_checkpoint
 from m23d.models.complexity import count_parameters
+from m23d_infer.config import FORMAT_VERSION, small_config, tiny_config
+from m23d_infer.errors import ConfigError, InputFileError, ModelFormatError
 
 LIMITS = (20, 26, 29, 33)
 

@@ -1,12 +1,12 @@
 """KPConv, the point-backbone helpers and kernel points on hand-built cases."""
+
 import numpy as np
 import pytest
 import torch
 
-from m23d_infer.config import tiny_config
-
 from m23d.models.kpconv import SHADOW_COORD, KPConv, kernel_points
 from m23d.models.point_backbone import PointBackbone, interpolate, max_pool
+from m23d_infer.config import tiny_config
 
 
 def _identity_kpconv(kernel_size=15, radius=1.0, sigma=0.8):

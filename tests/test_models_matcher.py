@@ -1,16 +1,16 @@
 """Matcher shapes, normalisation and the encode/match_tokens split (tiny config)."""
+
 import pytest
 import torch
-
-from m23d_infer import graph_io
-from m23d_infer.config import get_config, tiny_config
-from m23d_infer.errors import ConfigError, InputShapeError
 
 from m23d.models import Encoded, build_matcher
 from m23d.models.example_inputs import example_inputs
 from m23d.models.image_backbone import ImageBackbone
 from m23d.models.layers import group_count
 from m23d.models.positional_encoding import FourierEmbedding, token_coordinates
+from m23d_infer import graph_io
+from m23d_infer.config import get_config, tiny_config
+from m23d_infer.errors import ConfigError, InputShapeError
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,7 @@ def test_forward_shapes_and_normalisation(tiny):
         img_coarse, img_fine, pcd_coarse, pcd_fine = m(*args)
     h, w = cfg.image_size()
     gh, gw = cfg.token_grid()
-    nodes = sum((gh >> l) * (gw >> l) for l in range(cfg.patches.image_levels))
+    nodes = sum((gh >> level) * (gw >> level) for level in range(cfg.patches.image_levels))
     s = cfg.patches.pixel_stride
     n0, n_last = args[1].shape[0], args[cfg.points.num_stages].shape[0]
     assert img_coarse.shape == (nodes, cfg.transformer.coarse_dim)
@@ -71,7 +71,7 @@ def test_other_image_size_changes_token_grid(tiny):
     with torch.no_grad():
         img_coarse, img_fine, _, _ = m(image, *args[1:])
     gh, gw = cfg.token_grid(2 * d, d)
-    assert img_coarse.shape[0] == sum((gh >> l) * (gw >> l) for l in range(cfg.patches.image_levels))
+    assert img_coarse.shape[0] == sum((gh >> level) * (gw >> level) for level in range(cfg.patches.image_levels))
     assert img_fine.shape[2:] == (2 * d // cfg.patches.pixel_stride, d // cfg.patches.pixel_stride)
 
 

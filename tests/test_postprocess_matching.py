@@ -1,4 +1,5 @@
 """Coarse and fine matching vs plain-loop references."""
+
 import numpy as np
 import pytest
 

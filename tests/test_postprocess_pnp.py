@@ -1,4 +1,5 @@
 """PnP + RANSAC on synthetic correspondences."""
+
 import importlib.util
 from pathlib import Path
 
@@ -60,8 +61,13 @@ def test_failures_have_reasons():
     assert "NaN" in pnp.solve_pnp(bad, pts, bench.K, None, cfg).reason
     assert "pixels but" in pnp.solve_pnp(pix[:10], pts[:12], bench.K, None, cfg).reason
     # pure noise: no consistent pose (or too few inliers), never an exception
-    noise = pnp.solve_pnp(rng.uniform(0, 640, (200, 2)), rng.normal(size=(200, 3)) + [0, 0, 4], bench.K, None,
-                          MatchingConfig(pnp_reprojection_px=0.01, min_correspondences=20))
+    noise = pnp.solve_pnp(
+        rng.uniform(0, 640, (200, 2)),
+        rng.normal(size=(200, 3)) + [0, 0, 4],
+        bench.K,
+        None,
+        MatchingConfig(pnp_reprojection_px=0.01, min_correspondences=20),
+    )
     assert not noise.success and noise.reason
 
 

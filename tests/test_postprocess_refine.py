@@ -1,4 +1,5 @@
 """Pose-guided refinement (m23d_infer.postprocess.refine) on synthetic descriptors with a known pose."""
+
 import json
 
 import cv2
@@ -39,8 +40,13 @@ def test_radii_schedule_and_bad_settings():
     assert refine_radii(MatchingConfig(refine_radius_px=12, refine_min_radius_px=3, refine_shrink=0.5)) == (12, 6, 3)
     assert refine_radii(MatchingConfig(refine_radius_px=0)) == ()
     assert refine_radii(MatchingConfig(refine_radius_px=2, refine_min_radius_px=3)) == (2,)
-    for bad in (dict(refine_shrink=1.0), dict(refine_shrink=0.0), dict(refine_inlier_factor=0.0),
-                dict(refine_radius_px=-1.0), dict(refine_min_radius_px=0.0)):
+    for bad in (
+        dict(refine_shrink=1.0),
+        dict(refine_shrink=0.0),
+        dict(refine_inlier_factor=0.0),
+        dict(refine_radius_px=-1.0),
+        dict(refine_min_radius_px=0.0),
+    ):
         with pytest.raises(ConfigError):
             refine_radii(MatchingConfig(**bad))
 
@@ -81,8 +87,9 @@ def test_guided_matches_equal_a_brute_force_window_search(stride, radius):
 def test_guided_matches_drop_points_behind_the_surface():
     pts, desc, fmap, _ = _scene(n=50)
     hidden = pts[:1] * (1.0 + 3 * ZBUFFER_TOLERANCE_M / pts[0, 2])  # same ray, well behind point 0
-    _, idx, _ = guided_matches(np.eye(3), np.zeros(3), K, fmap, np.concatenate([desc, desc[:1]]),
-                               np.concatenate([pts, hidden]), radius=2)
+    _, idx, _ = guided_matches(
+        np.eye(3), np.zeros(3), K, fmap, np.concatenate([desc, desc[:1]]), np.concatenate([pts, hidden]), radius=2
+    )
     assert 0 in idx and len(pts) not in idx
 
 

@@ -1,4 +1,5 @@
 """Pair preparation: fusion, overlap, pair selection, the metadata written, bad input."""
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -111,7 +112,9 @@ def test_missing_and_corrupt_depth_are_skipped_and_reported(tmp_path):
     s = _plane_scene(tmp_path / "raw", shift=0.0, frames_per_block=3)
     (s / "seq-01" / "frame-000001.depth.png").unlink()
     (s / "seq-01" / "frame-000004.depth.png").write_bytes(b"not a png")
-    rep = prepare(tmp_path / "raw", tmp_path / "out", PrepareConfig(frames_per_fragment=3, image_offset=0), progress=False)
+    rep = prepare(
+        tmp_path / "raw", tmp_path / "out", PrepareConfig(frames_per_fragment=3, image_offset=0), progress=False
+    )
     files = [x["file"] for x in rep.skipped]
     assert any(f.endswith("frame-000001.depth.png") for f in files)
     assert any(f.endswith("frame-000004.depth.png") for f in files)

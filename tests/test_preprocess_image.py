@@ -1,4 +1,5 @@
 """Image preparation, K scaling and input validation."""
+
 import warnings
 
 import cv2
@@ -21,8 +22,9 @@ def _project(K, X):
     return x[:, :2] / x[:, 2:]
 
 
-@pytest.mark.parametrize("src,dst", [((480, 640), (240, 320)), ((480, 640), (120, 160)), ((240, 320), (480, 640)),
-                                     ((481, 641), (240, 320))])
+@pytest.mark.parametrize(
+    "src,dst", [((480, 640), (240, 320)), ((480, 640), (120, 160)), ((240, 320), (480, 640)), ((481, 641), (240, 320))]
+)
 def test_k_scaling_keeps_relative_location(src, dst):
     """A 3-D point lands at the same place in the image content before and after resizing."""
     (h, w), (th, tw) = src, dst
@@ -64,8 +66,9 @@ def test_prepare_image_formats_agree():
     base = prepare_image(rgb, K640 / [[2], [2], [1]], (240, 320))
     rgba = np.concatenate([rgb, np.full((240, 320, 1), 7, np.uint8)], axis=2)
     np.testing.assert_allclose(prepare_image(rgba, base.K, (240, 320)).tensor, base.tensor, atol=1e-6)
-    np.testing.assert_allclose(prepare_image(rgb.astype(np.uint16) * 257, base.K, (240, 320)).tensor,
-                               base.tensor, atol=1e-5)
+    np.testing.assert_allclose(
+        prepare_image(rgb.astype(np.uint16) * 257, base.K, (240, 320)).tensor, base.tensor, atol=1e-5
+    )
     np.testing.assert_allclose(prepare_image(rgb / 255.0, base.K, (240, 320)).tensor, base.tensor, atol=1e-5)
     grey = rgb[:, :, 0]
     g = prepare_image(grey, base.K, (240, 320))
@@ -75,16 +78,19 @@ def test_prepare_image_formats_agree():
     assert prepare_image(grey, base.K, (480, 640)).tensor.shape == (1, 1, 480, 640)
 
 
-@pytest.mark.parametrize("bad", [
-    np.zeros((4, 480, 640), np.uint8)[0:0],      # empty
-    np.zeros((480, 640, 2), np.uint8),           # 2 channels
-    np.zeros((3, 480, 640), np.uint8),           # CHW
-    np.zeros((1, 480, 640, 3), np.uint8),        # batch
-    np.zeros(10, np.uint8),
-    np.full((480, 640), np.nan, np.float32),
-    np.full((480, 640), 200.0),                  # float out of [0, 1]
-    np.zeros((480, 640), np.int32),
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros((4, 480, 640), np.uint8)[0:0],  # empty
+        np.zeros((480, 640, 2), np.uint8),  # 2 channels
+        np.zeros((3, 480, 640), np.uint8),  # CHW
+        np.zeros((1, 480, 640, 3), np.uint8),  # batch
+        np.zeros(10, np.uint8),
+        np.full((480, 640), np.nan, np.float32),
+        np.full((480, 640), 200.0),  # float out of [0, 1]
+        np.zeros((480, 640), np.int32),
+    ],
+)
 def test_prepare_image_errors(bad):
     with pytest.raises(InputShapeError) as e:
         prepare_image(bad, K640, (240, 320))
@@ -98,18 +104,21 @@ def test_aspect_error():
     assert issubclass(ImageAspectError, InputShapeError)
 
 
-@pytest.mark.parametrize("K,match", [
-    (np.eye(2), "3x3"),
-    (np.full((3, 3), np.nan), "NaN"),
-    ([[-5, 0, 320], [0, 5, 240], [0, 0, 1]], "positive"),
-    ([[500, 0, 320], [0, 500, 240], [0, 0, 2]], "last row"),
-    ([[500, 0, 320], [0, 500, 240], [0, 1, 1]], "last row"),
-    ([[500, 3, 320], [0, 500, 240], [0, 0, 1]], "skew"),
-    ([[500, 0, 320], [2, 500, 240], [0, 0, 1]], "transposed"),
-    ([[500, 0, 960], [0, 500, 540], [0, 0, 1]], "far outside"),
-    ([[0.8, 0, 0.5], [0, 1.1, 0.5], [0, 0, 1]], "normalised"),
-    ("abc", "numeric"),
-])
+@pytest.mark.parametrize(
+    "K,match",
+    [
+        (np.eye(2), "3x3"),
+        (np.full((3, 3), np.nan), "NaN"),
+        ([[-5, 0, 320], [0, 5, 240], [0, 0, 1]], "positive"),
+        ([[500, 0, 320], [0, 500, 240], [0, 0, 2]], "last row"),
+        ([[500, 0, 320], [0, 500, 240], [0, 1, 1]], "last row"),
+        ([[500, 3, 320], [0, 500, 240], [0, 0, 1]], "skew"),
+        ([[500, 0, 320], [2, 500, 240], [0, 0, 1]], "transposed"),
+        ([[500, 0, 960], [0, 500, 540], [0, 0, 1]], "far outside"),
+        ([[0.8, 0, 0.5], [0, 1.1, 0.5], [0, 0, 1]], "normalised"),
+        ("abc", "numeric"),
+    ],
+)
 def test_validate_intrinsics_errors(K, match):
     with pytest.raises(IntrinsicsError, match=match):
         validate_intrinsics(K, (480, 640))
@@ -134,9 +143,14 @@ def test_validate_cloud():
     q[:50, 0] = np.nan
     with pytest.raises(InputShapeError, match="NaN"):
         validate_cloud(q)
-    for bad, match in [(np.zeros(10), "2-D"), (np.zeros((10, 2)), "3 columns"), (np.zeros((0, 3)), "empty"),
-                       (np.ones((2, 3)), "at least"), (np.ones((50, 3)), "identical"),
-                       (np.array([["a", "b", "c"]] * 5), "numeric")]:
+    for bad, match in [
+        (np.zeros(10), "2-D"),
+        (np.zeros((10, 2)), "3 columns"),
+        (np.zeros((0, 3)), "empty"),
+        (np.ones((2, 3)), "at least"),
+        (np.ones((50, 3)), "identical"),
+        (np.array([["a", "b", "c"]] * 5), "numeric"),
+    ]:
         with pytest.raises(InputShapeError, match=match):
             validate_cloud(bad)
     with warnings.catch_warnings():

@@ -1,4 +1,5 @@
 """Point partition and image patches vs plain references."""
+
 import numpy as np
 import pytest
 
@@ -42,16 +43,19 @@ def test_image_patches_indices():
     assert ip.grid_shapes == ((8, 12), (4, 6), (2, 3))
     assert ip.node_level_offset == (0, 96, 120) and ip.num_nodes == 126
     # reference: loop over nodes and pixels
-    for l, c in enumerate(ip.cells):
-        gh, gw = ip.grid_shapes[l]
-        assert ip.pixel_index[l].shape == (gh * gw, (c // s) ** 2)
+    for level, c in enumerate(ip.cells):
+        gh, gw = ip.grid_shapes[level]
+        assert ip.pixel_index[level].shape == (gh * gw, (c // s) ** 2)
         for node in range(gh * gw):
             r, k = divmod(node, gw)  # row-major
-            ref = [(v // s) * (W // s) + (u // s)
-                   for v in range(r * c, (r + 1) * c, s) for u in range(k * c, (k + 1) * c, s)]
-            np.testing.assert_array_equal(ip.pixel_index[l][node], ref)
+            ref = [
+                (v // s) * (W // s) + (u // s)
+                for v in range(r * c, (r + 1) * c, s)
+                for u in range(k * c, (k + 1) * c, s)
+            ]
+            np.testing.assert_array_equal(ip.pixel_index[level][node], ref)
         # the cells of a level tile the fine map exactly once
-        assert np.array_equal(np.sort(ip.pixel_index[l].ravel()), np.arange(80 * 120))
+        assert np.array_equal(np.sort(ip.pixel_index[level].ravel()), np.arange(80 * 120))
     uv = ip.pixel_uv(ip.pixel_index[1][7])
     r, k = divmod(7, 6)
     assert uv[0].tolist() == [k * 40, r * 40] and uv[1].tolist() == [k * 40 + 2, r * 40]
@@ -75,8 +79,8 @@ def test_image_node_valid():
     ip = pt.image_patches(160, 160, cfg)
     assert pt.image_node_valid(None, ip, cfg).all()
     depth = np.zeros((160, 160))
-    depth[0, 0] = 1.0            # node 0 of every level (sampled pixel)
-    depth[1, 21] = 2.0           # odd row: not a sampled pixel -> ignored
+    depth[0, 0] = 1.0  # node 0 of every level (sampled pixel)
+    depth[1, 21] = 2.0  # odd row: not a sampled pixel -> ignored
     depth[40, 60] = cfg.max_depth + 0.1  # too far
     depth[100, 100] = np.nan
     depth[42, 62] = cfg.max_depth  # exactly max_depth: valid; fine (21, 31), level-0 node (2, 3)
@@ -84,9 +88,9 @@ def test_image_node_valid():
     ref = np.zeros(ip.num_nodes, bool)
     ref[[0, 64, 80]] = True
     ref[0 * 8 + 0] = True
-    ref[2 * 8 + 3] = True          # level 0, cell (2,3)
-    ref[64 + 1 * 4 + 1] = True     # level 1 cell (1,1) contains (42,62)
-    ref[80 + 0] = True             # level 2 cell (0,0) contains both
+    ref[2 * 8 + 3] = True  # level 0, cell (2,3)
+    ref[64 + 1 * 4 + 1] = True  # level 1 cell (1,1) contains (42,62)
+    ref[80 + 0] = True  # level 2 cell (0,0) contains both
     np.testing.assert_array_equal(v, ref)
     with pytest.raises(InputShapeError):
         pt.image_node_valid(np.zeros((80, 80)), ip, cfg)

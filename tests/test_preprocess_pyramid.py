@@ -1,4 +1,5 @@
 """Neighbour pyramid vs brute-force numpy references."""
+
 import numpy as np
 import pytest
 
@@ -148,7 +149,9 @@ def test_runtime_numpy_side_imports_no_torch():
     import subprocess
     import sys
 
-    code = ("import sys; import m23d_infer.preprocess.pyramid, m23d_infer.preprocess.patches, "
-            "m23d_infer.preprocess.image, m23d_infer.preprocess.validate, m23d_infer.postprocess.matching, "
-            "m23d_infer.postprocess.pnp, m23d_infer.io.readers; assert 'torch' not in sys.modules")
+    code = (
+        "import sys; import m23d_infer.preprocess.pyramid, m23d_infer.preprocess.patches, "
+        "m23d_infer.preprocess.image, m23d_infer.preprocess.validate, m23d_infer.postprocess.matching, "
+        "m23d_infer.postprocess.pnp, m23d_infer.io.readers; assert 'torch' not in sys.modules"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,4 +1,5 @@
 """int8 precision mode: `m23d quantize` / quantize_model writes a loadable m23d model that says what it is."""
+
 import json
 
 import numpy as np
@@ -7,6 +8,8 @@ from typer.testing import CliRunner
 
 pytest.importorskip("onnx")
 
+from foreign_onnx import write_identity_onnx
+
 from m23d.cli.app import app
 from m23d.export.quantize import META_PRECISION, OP_SETS, quantize_model
 from m23d_infer import Registrar
@@ -14,8 +17,6 @@ from m23d_infer.errors import ConfigError, ExportError, InputFileError, ModelFor
 from m23d_infer.graph import MatcherGraph, read_model_info
 from m23d_infer.preprocess.image import prepare_image
 from m23d_infer.preprocess.pyramid import build_point_pyramid, voxel_downsample
-
-from foreign_onnx import write_identity_onnx
 
 
 def _feeds(info, scene):
@@ -78,12 +79,29 @@ def test_cli_quantize(tiny_model_path, tmp_path):
     assert res.exit_code == 2 and "already quantised" in res.output
 
 
+@pytest.mark.slow
 def test_bench_precision_reports_every_variant(tiny_model_path, tmp_path):
     from m23d.bench.bench_precision import format_table, main
 
     out = tmp_path / "p.json"
-    main(["--model", str(tiny_model_path), "--threads", "1", "--runs", "1", "--warmup", "0", "--points", "1500",
-          "--cache", str(tmp_path), "--out", str(out)])
+    main(
+        [
+            "--model",
+            str(tiny_model_path),
+            "--threads",
+            "1",
+            "--runs",
+            "1",
+            "--warmup",
+            "0",
+            "--points",
+            "1500",
+            "--cache",
+            str(tmp_path),
+            "--out",
+            str(out),
+        ]
+    )
     results = json.loads(out.read_text())
     assert set(results["variants"]) == {"fp32"} | {f"int8-{k}" for k in OP_SETS}
     for row in results["variants"].values():
@@ -116,4 +134,3 @@ def test_a_copy_of_a_quantised_model_still_says_it_is_int8(tiny_model_path, tmp_
     assert info.config.matching.fine_topk == 2
     with pytest.raises(ExportError, match="already quantised"):
         quantize_model(copy, tmp_path / "qq.onnx")
-

@@ -1,4 +1,5 @@
 """Readers: round trips and one InputFileError per kind of bad file."""
+
 import json
 
 import cv2
@@ -42,9 +43,13 @@ def _palette_png(path):
         return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
 
     raw = b"\x00\x00\x01" + b"\x00\x02\x00"
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 2, 2, 8, 3, 0, 0, 0))
-           + chunk(b"PLTE", bytes([255, 0, 0, 0, 255, 0, 0, 0, 255])) + chunk(b"IDAT", zlib.compress(raw))
-           + chunk(b"IEND", b""))
+    png = (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", 2, 2, 8, 3, 0, 0, 0))
+        + chunk(b"PLTE", bytes([255, 0, 0, 0, 255, 0, 0, 0, 255]))
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
     path.write_bytes(png)
 
 
@@ -189,10 +194,13 @@ def test_intrinsics(tmp_path):
     np.testing.assert_allclose(rd.read_intrinsics(tmp_path / "p.json"), K)
     (tmp_path / "m.json").write_text(json.dumps({"intrinsic_matrix": K.T.ravel().tolist()}))
     np.testing.assert_allclose(rd.read_intrinsics(tmp_path / "m.json"), K)
-    for name, text, match in [("a.txt", "1 2 3\n4 5 6\n", "3x3"), ("b.json", "{bad", "not valid JSON"),
-                              ("c.json", '{"fx": 1}', "intrinsic_matrix"),
-                              ("d.json", '{"intrinsic_matrix": [1, 2]}', "9 numbers"),
-                              ("e.txt", "nan 0 0\n0 1 0\n0 0 1\n", "NaN")]:
+    for name, text, match in [
+        ("a.txt", "1 2 3\n4 5 6\n", "3x3"),
+        ("b.json", "{bad", "not valid JSON"),
+        ("c.json", '{"fx": 1}', "intrinsic_matrix"),
+        ("d.json", '{"intrinsic_matrix": [1, 2]}', "9 numbers"),
+        ("e.txt", "nan 0 0\n0 1 0\n0 0 1\n", "NaN"),
+    ]:
         (tmp_path / name).write_text(text)
         with pytest.raises(InputFileError, match=match):
             rd.read_intrinsics(tmp_path / name)

@@ -1,4 +1,5 @@
 """7-Scenes layout, determinism, the sensor model, trajectories and textures of the synthetic data."""
+
 import hashlib
 import json
 
@@ -37,7 +38,11 @@ def test_7scenes_layout_and_determinism(tmp_path):
             for kind in ("color.png", "depth.png", "pose.txt"):
                 assert (s / seq / f"frame-{i:06d}.{kind}").is_file()
     T = np.loadtxt(s / "seq-01" / "frame-000000.pose.txt")
-    assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
+    assert (
+        T.shape == (4, 4)
+        and np.allclose(T[3], [0, 0, 0, 1])
+        and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
+    )
     assert not any(p.name.startswith(".tmp") for p in (tmp_path / "a").iterdir())
     assert json.loads((tmp_path / "a" / "synth-info.json").read_text())["seed"] == 5
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
@@ -46,7 +51,9 @@ def test_7scenes_layout_and_determinism(tmp_path):
 
 def test_colour_only_on_selected_frames_and_same_depth(tmp_path):
     full = SynthConfig(**{**TINY, "sequences": 1, "test_sequences": 0, "frames_per_sequence": 4})
-    sparse = SynthConfig(**{**TINY, "sequences": 1, "test_sequences": 0, "frames_per_sequence": 4, "color_every": 2, "color_offset": 1})
+    sparse = SynthConfig(
+        **{**TINY, "sequences": 1, "test_sequences": 0, "frames_per_sequence": 4, "color_every": 2, "color_offset": 1}
+    )
     synthesize(tmp_path / "full", 1, 3, full, progress=False)
     synthesize(tmp_path / "sparse", 1, 3, sparse, progress=False)
     seq = tmp_path / "sparse" / "scene-0000" / "seq-01"
@@ -70,12 +77,17 @@ def test_depth_noise_grows_with_depth_squared_and_is_quantised():
     cos = np.ones_like(z1)
     d1 = simulate_depth(z1, cos, rng, cfg) / 1000.0
     d4 = simulate_depth(z4, cos, rng, cfg) / 1000.0
-    s = lambda z: cfg.sigma_a + cfg.sigma_b * (z - cfg.sigma_z0) ** 2
+
+    def s(z):
+        return cfg.sigma_a + cfg.sigma_b * (z - cfg.sigma_z0) ** 2
+
     assert abs(d1.std() - s(1.0)) < 0.25 * s(1.0)
     assert abs(d4.std() - s(4.0)) < 0.1 * s(4.0)
     assert d4.std() > 5 * d1.std()
     # Kinect disparity quantisation: depth takes few distinct values far away
-    q = simulate_depth(np.linspace(3.0, 3.1, 1000)[None], np.ones((1, 1000)), rng, DepthSensorConfig(holes=False, sigma_a=0, sigma_b=0))
+    q = simulate_depth(
+        np.linspace(3.0, 3.1, 1000)[None], np.ones((1, 1000)), rng, DepthSensorConfig(holes=False, sigma_a=0, sigma_b=0)
+    )
     assert len(np.unique(q)) < 10
 
 
@@ -159,15 +171,29 @@ def test_cli_synth_takes_its_defaults_from_synth_config(tmp_path):
 
     from m23d.cli.data_cmds import data_app
 
-    res = CliRunner().invoke(data_app, ["synth", str(tmp_path / "a"), "--frames", "2", "--size", "48x64",
-                                        "--no-shadows", "--quiet"])
+    res = CliRunner().invoke(
+        data_app, ["synth", str(tmp_path / "a"), "--frames", "2", "--size", "48x64", "--no-shadows", "--quiet"]
+    )
     assert res.exit_code == 0, res.output
     written = json.loads((tmp_path / "a" / "synth-info.json").read_text())["config"]
     default = SynthConfig()
     assert (written["height"], written["width"], written["frames_per_sequence"]) == (48, 64, 2)
     assert (written["sequences"], written["test_sequences"]) == (default.sequences, default.test_sequences)
-    res = CliRunner().invoke(data_app, ["synth", str(tmp_path / "b"), "--frames", "2", "--sequences", "1",
-                                        "--size", "48x64", "--no-shadows", "--quiet"])
+    res = CliRunner().invoke(
+        data_app,
+        [
+            "synth",
+            str(tmp_path / "b"),
+            "--frames",
+            "2",
+            "--sequences",
+            "1",
+            "--size",
+            "48x64",
+            "--no-shadows",
+            "--quiet",
+        ],
+    )
     assert res.exit_code == 0, res.output
     written = json.loads((tmp_path / "b" / "synth-info.json").read_text())["config"]
     assert (written["sequences"], written["test_sequences"]) == (1, 0)

@@ -1,4 +1,5 @@
 """The renderer's geometry: OpenCV rays, depth on the mesh, poses/intrinsics vs the image."""
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -24,7 +25,8 @@ def test_rays_pass_through_integer_pixels_like_shifted_open3d_pinhole():
     Ks[0, 2] += 0.5  # Open3D's create_rays_pinhole shoots through u + 0.5, v + 0.5
     Ks[1, 2] += 0.5
     o3d_rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(Ks), o3d.core.Tensor(np.eye(4)), W, H).numpy()
+        o3d.core.Tensor(Ks), o3d.core.Tensor(np.eye(4)), W, H
+    ).numpy()
     np.testing.assert_allclose(ours, o3d_rays[..., 3:], atol=1e-6)
     # and pixel (cx, cy) looks straight ahead
     assert np.allclose(ours[int(K[1, 2] - 0.5), int(K[0, 2] - 0.5), :2], [-0.5 / K[0, 0], -0.5 / K[1, 1]])
@@ -36,8 +38,9 @@ def _box_layout():
     b = MeshBuilder()
     b.extend(box((0.6, 0.6, 0.6), 0).transformed(np.eye(3), (0.0, 0.0, 0.0)))
     lighting = Lighting(lights=(), ambient=np.ones(3), exposure=1.0)
-    return SceneLayout(mesh=b.build(), materials=[white], lighting=lighting, room=(1, 1, 1), footprints=[],
-                       targets=np.zeros((1, 3)))
+    return SceneLayout(
+        mesh=b.build(), materials=[white], lighting=lighting, room=(1, 1, 1), footprints=[], targets=np.zeros((1, 3))
+    )
 
 
 def test_rendered_box_corners_project_where_K_T_says(tmp_path):
@@ -62,15 +65,22 @@ def test_rendered_box_corners_project_where_K_T_says(tmp_path):
     # the nearest corner's pixel sees (almost) the corner's depth
     i = int(np.argmin(z))
     u0, v0 = np.rint(uv[i]).astype(int)
-    patch = fr.depth_mm[v0 - 1:v0 + 2, u0 - 1:u0 + 2] / 1000.0
+    patch = fr.depth_mm[v0 - 1 : v0 + 2, u0 - 1 : u0 + 2] / 1000.0
     assert np.abs(patch[patch > 0] - z[i]).min() < 0.03
 
 
 @pytest.fixture(scope="module")
 def ideal_scene(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth")
-    cfg = SynthConfig(height=H, width=W, frames_per_sequence=3, sequences=1, test_sequences=0,
-                      depth=DepthSensorConfig.ideal(), colour=ColourSensorConfig.ideal())
+    cfg = SynthConfig(
+        height=H,
+        width=W,
+        frames_per_sequence=3,
+        sequences=1,
+        test_sequences=0,
+        depth=DepthSensorConfig.ideal(),
+        colour=ColourSensorConfig.ideal(),
+    )
     render_scene(out, "scene", 123, cfg)
     from m23d.data.synth.writer import build_scene
 

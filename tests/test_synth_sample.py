@@ -1,4 +1,5 @@
 """The bundled sample examples/synth-sample is small, readable, and its pose agrees with its image."""
+
 import json
 from pathlib import Path
 

@@ -1,4 +1,5 @@
 """m23d_infer.tables: the one text/Markdown table writer (runtime eval report and bench scripts)."""
+
 from m23d_infer.tables import column_widths, markdown_table, text_table
 
 

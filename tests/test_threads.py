@@ -1,4 +1,4 @@
-"""Sharing and determinism (issue 7, part 4).
+"""Sharing and determinism.
 
 * One Registrar used from 4 threads at once gives the same results as sequential calls.
 * The same inputs give the same pose, bit for bit: seeded RANSAC (``Registrar(seed=...)``),
@@ -6,6 +6,7 @@
 * The seed is honoured end to end: it reaches the PnP and the ``max_points`` subsample, and the
   CLI's ``--seed`` reaches the Registrar.
 """
+
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
@@ -36,10 +37,15 @@ def _same(a, b) -> None:
     np.testing.assert_array_equal(a.points, b.points)
     np.testing.assert_array_equal(a.scores, b.scores)
     np.testing.assert_array_equal(a.inliers, b.inliers)
-    assert (a.success, a.reason, a.confidence, a.inlier_coverage) == (b.success, b.reason, b.confidence,
-                                                                         b.inlier_coverage)
+    assert (a.success, a.reason, a.confidence, a.inlier_coverage) == (
+        b.success,
+        b.reason,
+        b.confidence,
+        b.inlier_coverage,
+    )
 
 
+@pytest.mark.slow
 def test_four_threads_match_sequential(tiny_registrar, inputs):
     sequential = [tiny_registrar.register(*x) for x in inputs]
     assert any(r.num_correspondences for r in sequential)  # the comparison is not vacuous
@@ -50,6 +56,7 @@ def test_four_threads_match_sequential(tiny_registrar, inputs):
         _same(res, sequential[i])
 
 
+@pytest.mark.slow
 def test_same_inputs_same_pose_across_instances(tiny_registrar, tiny_model_path, inputs):
     other = Registrar(tiny_model_path, num_threads=2, seed=tiny_registrar.seed)
     for x in inputs[:2]:
@@ -96,7 +103,19 @@ def test_cli_seed_reaches_registrar(monkeypatch, tmp_path, tiny_model_path, tiny
             super().__init__(*args, **kwargs)
 
     monkeypatch.setattr(registrar_module, "Registrar", Spy)
-    res = CliRunner().invoke(app, ["register", str(tmp_path / "i.png"), str(tmp_path / "c.npy"), "-k",
-                                   str(tmp_path / "K.txt"), "-m", str(tiny_model_path), "--seed", "7"])
+    res = CliRunner().invoke(
+        app,
+        [
+            "register",
+            str(tmp_path / "i.png"),
+            str(tmp_path / "c.npy"),
+            "-k",
+            str(tmp_path / "K.txt"),
+            "-m",
+            str(tiny_model_path),
+            "--seed",
+            "7",
+        ],
+    )
     assert res.exit_code in (0, 1), res.output
     assert seeds == [7]

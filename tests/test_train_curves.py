@@ -1,4 +1,5 @@
 """m23d.train.curves draws every run's curves and refuses a folder without logs."""
+
 import json
 
 import numpy as np
@@ -69,5 +70,5 @@ def test_a_long_legend_wraps_onto_more_rows(tmp_path):
     pic = draw_curves(runs, names, smooth=5, panel_size=(150, 200))  # 450 px: one name per row
     assert pic.shape == (200 + 3 * LEGEND_HEIGHT, 450, 3)
     for k, colour in enumerate(COLOURS[:3]):  # each name in its own row
-        row = pic[200 + k * LEGEND_HEIGHT:200 + (k + 1) * LEGEND_HEIGHT].astype(int)
+        row = pic[200 + k * LEGEND_HEIGHT : 200 + (k + 1) * LEGEND_HEIGHT].astype(int)
         assert (np.abs(row - colour).sum(-1) == 0).sum() > 20

@@ -1,14 +1,15 @@
 """Training samples: augmentation keeps the ground truth consistent; randomness is reproducible."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
-from m23d_infer.config import get_config
 from m23d.train.config import TrainConfig
 from m23d.train.dataset import PairDataset, augmentation_transform, find_split, rotation_matrix
 from m23d.train.toy_data import write_box_room_split
+from m23d_infer.config import get_config
 
 
 @pytest.fixture(scope="module")
@@ -88,8 +89,9 @@ def test_train_config_of_checkpoint_reads_the_saved_one_else_defaults(tiny_check
     ck = load_checkpoint(tiny_checkpoint[0])  # weights only: the defaults, resolved for its matcher config
     assert TrainConfig.of_checkpoint(ck) == TrainConfig().resolve(ck.config)
     saved = TrainConfig(mask_strategy="none", lr=3e-5)
-    path = save_checkpoint(tmp_path / "t.pt", ck.matcher, ck.neighbor_limits,
-                           train_state={"train_config": saved.to_dict()})
+    path = save_checkpoint(
+        tmp_path / "t.pt", ck.matcher, ck.neighbor_limits, train_state={"train_config": saved.to_dict()}
+    )
     got = TrainConfig.of_checkpoint(load_checkpoint(path))
     assert got == saved.resolve(ck.config) and got.lr == 3e-5 and got.mask_strategy == "none"
 

@@ -1,4 +1,5 @@
 """m23d.train.diagnose on a tiny checkpoint and the toy split: every diagnostic is reported and in range."""
+
 import math
 
 import pytest
@@ -12,8 +13,18 @@ def test_diagnose_reports_every_quantity_in_range(tiny_checkpoint):
     report = diagnose(ckpt, meta / "val.pkl", pairs=2, window=3, progress=False)
     m = report["mean"]
     assert report["pairs"] == 2 and len(report["per_pair"]) == 2
-    for key in ("coarse_precision", "coarse_top1", "coarse_top1_chance", "fine_ir_in_oracle", "fine_ir_random_pick",
-                "local_top1", "local_chance", "local_best_on_border", "local_border_chance", "structured_fraction"):
+    for key in (
+        "coarse_precision",
+        "coarse_top1",
+        "coarse_top1_chance",
+        "fine_ir_in_oracle",
+        "fine_ir_random_pick",
+        "local_top1",
+        "local_chance",
+        "local_best_on_border",
+        "local_border_chance",
+        "structured_fraction",
+    ):
         assert key in m and (math.isnan(m[key]) or 0.0 <= m[key] <= 1.0), key
     for key in ("cos_img_img", "cos_pcd_pcd", "cos_gt_pairs", "cos_random_pairs"):
         assert -1.0 <= m[key] <= 1.0

@@ -1,4 +1,5 @@
 """m23d.train.generalisation: the same validation on train and val pairs, side by side."""
+
 from m23d.train.generalisation import generalisation, main
 
 

@@ -1,12 +1,13 @@
 """Ground truth: node overlaps and pixel-point pairs, against hand-made scenes and a brute-force loop."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from m23d.train.gt import fine_correspondences, image_geometry, node_overlaps, point_geometry
 from m23d_infer.config import PatchConfig
 from m23d_infer.preprocess.patches import image_patches, partition_points
-from m23d.train.gt import fine_correspondences, image_geometry, node_overlaps, point_geometry
 
 K = np.array([[20.0, 0, 19.5], [0, 20.0, 19.5], [0, 0, 1]])
 PATCHES = PatchConfig(cell_px=20, image_levels=1, min_points_per_node=0)
@@ -111,15 +112,21 @@ def test_node_overlaps_match_brute_force():
     img = image_geometry(depth, Kb, 2, 6.0)
     ip = image_patches(80, 80, patches)
     vis = img.points.numpy()[img.valid.numpy()]
-    pts = np.concatenate([vis[rng.choice(len(vis), 300)] + rng.normal(size=(300, 3)) * 0.02,
-                          rng.normal(size=(100, 3)) * 0.5 + [0, 0, 1.6]]).astype(np.float32)
+    pts = np.concatenate(
+        [
+            vis[rng.choice(len(vis), 300)] + rng.normal(size=(300, 3)) * 0.02,
+            rng.normal(size=(100, 3)) * 0.5 + [0, 0, 1.6],
+        ]
+    ).astype(np.float32)
     nodes = pts[rng.choice(len(pts), 12, replace=False)]
     pp = partition_points(pts, nodes, patches)
     T = np.eye(4)
     pcd = point_geometry(pts, Kb, T)
     gt = node_overlaps(img, ip, pcd, pp, 0.0375, 8.0)
-    got = {(int(a), int(b)): (float(c), float(d)) for a, b, c, d in
-           zip(gt.img_nodes, gt.pcd_nodes, gt.img_overlaps, gt.pcd_overlaps)}
+    got = {
+        (int(a), int(b)): (float(c), float(d))
+        for a, b, c, d in zip(gt.img_nodes, gt.pcd_nodes, gt.img_overlaps, gt.pcd_overlaps)
+    }
     ref = _brute_force(img, ip, pcd, pp, 0.0375, 8.0)
     assert len(ref) > 5
     assert set(got) == set(ref)

@@ -1,4 +1,5 @@
 """Circle losses against hand-computed small examples."""
+
 from __future__ import annotations
 
 import math
@@ -8,9 +9,9 @@ import pytest
 import torch
 
 from m23d.train.config import TrainConfig
-from m23d_infer.config import get_config
 from m23d.train.gt import CoarseGT, FineGT, ImageGeometry, PointGeometry
 from m23d.train.losses import coarse_matching_loss, feature_distances, fine_matching_loss, weighted_circle_loss
+from m23d_infer.config import get_config
 
 
 def _softplus(x: float) -> float:
@@ -61,8 +62,10 @@ def test_coarse_loss_by_hand():
     img = torch.tensor([[math.cos(a), math.sin(a)] for a in ang_img], dtype=torch.float64)
     pcd = torch.tensor([[math.cos(a), math.sin(a)] for a in ang_pcd], dtype=torch.float64)
     gt = CoarseGT(
-        img_nodes=torch.tensor([0, 1]), pcd_nodes=torch.tensor([0, 1]),
-        img_overlaps=torch.tensor([0.5, 0.25]), pcd_overlaps=torch.tensor([0.4, 0.35]),
+        img_nodes=torch.tensor([0, 1]),
+        pcd_nodes=torch.tensor([0, 1]),
+        img_overlaps=torch.tensor([0.5, 0.25]),
+        pcd_overlaps=torch.tensor([0.4, 0.35]),
     )
     loss = coarse_matching_loss(img, pcd, gt, cfg)
 
@@ -84,11 +87,15 @@ def test_coarse_loss_by_hand():
 
 def _geometry(img_pts, img_uv, pcd_pts, pcd_uv):
     img = ImageGeometry(
-        points=torch.tensor(img_pts, dtype=torch.float32), valid=torch.ones(len(img_pts), dtype=torch.bool),
-        uv=torch.tensor(img_uv, dtype=torch.float32), fine_shape=(1, len(img_pts)), stride=2,
+        points=torch.tensor(img_pts, dtype=torch.float32),
+        valid=torch.ones(len(img_pts), dtype=torch.bool),
+        uv=torch.tensor(img_uv, dtype=torch.float32),
+        fine_shape=(1, len(img_pts)),
+        stride=2,
     )
     pcd = PointGeometry(
-        points_cam=torch.tensor(pcd_pts, dtype=torch.float32), uv=torch.tensor(pcd_uv, dtype=torch.float32),
+        points_cam=torch.tensor(pcd_pts, dtype=torch.float32),
+        uv=torch.tensor(pcd_uv, dtype=torch.float32),
         in_front=torch.ones(len(pcd_pts), dtype=torch.bool),
     )
     return img, pcd
@@ -111,10 +118,13 @@ def test_fine_loss_by_hand():
 
     g = 24.0
     D = [[math.sqrt(2 - 2 * math.cos(a - b) + 1e-8) for b in ang_pcd] for a in ang_img]
+
     def pos(i):
         return g * (D[i][i] - 0.1) * max(0.0, D[i][i] - 0.1)
+
     def neg(i, j):
         return g * (1.4 - D[i][j]) * max(0.0, 1.4 - D[i][j])
+
     # pos = diagonal; neg: (0,1), (1,0), (1,2), (2,1); (0,2), (2,0) ignored (6 cm, 10 px)
     rows = [
         _softplus(_lse([pos(0), 0, 0]) + _lse([0, neg(0, 1), 0])) / g,

@@ -1,4 +1,5 @@
 """ID-MAE modules: shapes, masking semantics, and losses that fall when overfitting one tiny input."""
+
 from __future__ import annotations
 
 import torch

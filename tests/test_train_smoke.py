@@ -1,4 +1,5 @@
 """End to end: train `tiny` on a toy split with every mask strategy, save, resume, export; bad input."""
+
 from __future__ import annotations
 
 import json
@@ -8,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+from m23d.train import MASK_STRATEGIES, TrainConfig, train
+from m23d.train.toy_data import write_box_room_split
 from m23d_infer.config import get_config
 from m23d_infer.dataset import write_metadata
 from m23d_infer.errors import ConfigError, DataError, TrainingError
-from m23d.train import MASK_STRATEGIES, TrainConfig, train
-from m23d.train.toy_data import write_box_room_split
 
 FAST = dict(points_cap=1500, rl_warmup_epochs=0, imae_start_epoch=0, progress=False, num_threads=1, seed=3)
 
@@ -63,6 +64,7 @@ def _onnx_initializers(onnx_path, matcher) -> tuple[int, int, list]:
     return total, in_params, sorted(others)
 
 
+@pytest.mark.slow
 def test_every_strategy_trains_saves_and_exports_without_aux(toy, tmp_path):
     from m23d.export import export_checkpoint
     from m23d.models import build_matcher, load_checkpoint
@@ -98,9 +100,13 @@ def test_every_strategy_trains_saves_and_exports_without_aux(toy, tmp_path):
         export_checkpoint(out / "last.pt", onnx_path, verify=False)
         total, in_params, others = _onnx_initializers(onnx_path, ckpt.matcher)
         # every weight exactly once (the exporter keeps one copy of identical tensors), nothing else
-        unique = {(str(p.dtype), tuple(p.shape), p.detach().numpy().tobytes()): p.numel() for p in ckpt.matcher.parameters()}
+        unique = {
+            (str(p.dtype), tuple(p.shape), p.detach().numpy().tobytes()): p.numel() for p in ckpt.matcher.parameters()
+        }
         assert in_params == sum(unique.values())
-        aux_keys = {np.sort(v.numpy().ravel()).tobytes() for v in aux.values() if v.numel() > 1 and v.unique().numel() > 1}
+        aux_keys = {
+            np.sort(v.numpy().ravel()).tobytes() for v in aux.values() if v.numel() > 1 and v.unique().numel() > 1
+        }
         assert not aux_keys & {k[1] for k in others}
         exported[strategy] = (total - in_params, others)
         if strategy == "none":  # provenance: training data, steps, date, the validation the checkpoint saw
@@ -159,8 +165,8 @@ def test_a_non_finite_gradient_stops_the_run(toy, tmp_path, monkeypatch):
 
     real = trainer.build_matcher
 
-    def poisoned(cfg):  # finite losses, one NaN gradient
-        matcher = real(cfg)
+    def poisoned(cfg, **kw):  # finite losses, one NaN gradient
+        matcher = real(cfg, **kw)
         next(matcher.parameters()).register_hook(lambda g: g * float("nan"))
         return matcher
 
@@ -217,8 +223,10 @@ def test_table_iv_switches_build_the_right_modules():
     from m23d.train.wrapper import M23DTrainModel
 
     cfg = get_config("tiny")
+
     def aux(**kw):
         return set(M23DTrainModel(build_matcher(cfg), cfg, TrainConfig(**kw)).aux)
+
     assert aux() == {"point_mae", "image_mae", "policy"}
     assert aux(image_mae=False) == {"point_mae", "policy"}  # Table IV F2
     assert aux(point_mae=False) == {"image_mae", "policy"}  # F1
@@ -228,6 +236,7 @@ def test_table_iv_switches_build_the_right_modules():
     assert m.aux["image_mae"].cross is None  # F3
 
 
+@pytest.mark.slow
 def test_mae_losses_fall_when_overfitting_one_pair(toy):
     from m23d.models import build_matcher
     from m23d.train.dataset import PairDataset, find_split
@@ -260,18 +269,35 @@ def test_cli_train_and_one_line_error(toy, tmp_path):
     from m23d.cli.app import app
 
     runner = CliRunner()
-    args = ["train", "--config", "tiny", "--data", str(toy), "--out", str(tmp_path / "cli"), "--max-steps", "1",
-            "--no-progress", "--threads", "1", "--mask-strategy", "random", "--set", "points_cap=1500"]
+    args = [
+        "train",
+        "--config",
+        "tiny",
+        "--data",
+        str(toy),
+        "--out",
+        str(tmp_path / "cli"),
+        "--max-steps",
+        "1",
+        "--no-progress",
+        "--threads",
+        "1",
+        "--mask-strategy",
+        "random",
+        "--set",
+        "points_cap=1500",
+    ]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["steps"] == 1
     res = runner.invoke(app, args + ["--resume", str(tmp_path / "cli"), "--max-steps", "2"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["steps"] == 2
-    bad = runner.invoke(app, ["train", "--config", "nope", "--data", str(toy), "--out", str(tmp_path / "x"),
-                              "--no-progress"])
-    assert bad.exit_code == 2
-    assert "unknown config 'nope'" in bad.output and len(bad.output.strip().splitlines()) == 1
+    bad = runner.invoke(
+        app, ["train", "--config", "nope", "--data", str(toy), "--out", str(tmp_path / "x"), "--no-progress"]
+    )
+    assert bad.exit_code == 2  # a closed choice: the usage error names the value and lists the presets
+    assert "'nope' is not one of" in bad.output and "'lite'" in bad.output
 
 
 def test_ctrl_c_stops_after_the_step_saves_and_resumes(toy, tmp_path, monkeypatch):
@@ -403,8 +429,13 @@ def test_init_from_starts_a_new_run_from_the_weights(toy, tmp_path, monkeypatch)
     # another MAE/RL setup: the matcher is taken, the training heads start fresh
     with monkeypatch.context() as m:
         m.setattr(torch.optim.Adam, "step", lambda self, closure=None: None)
-        plain = train(toy, tmp_path / "c", config="tiny", init_from=tmp_path / "a",
-                      train_cfg=cfg.replace(max_steps=1, mask_strategy="none", image_mae=False, point_mae=False))
+        plain = train(
+            toy,
+            tmp_path / "c",
+            config="tiny",
+            init_from=tmp_path / "a",
+            train_cfg=cfg.replace(max_steps=1, mask_strategy="none", image_mae=False, point_mae=False),
+        )
     assert _tensors_equal(a.matcher.state_dict(), load_checkpoint(plain.checkpoint).matcher.state_dict())
 
 
@@ -421,7 +452,8 @@ def test_lean_copy_drops_only_adams_moments_and_resumes(toy, tmp_path, capsys):
     """`python -m m23d.train.carry`: the carried file is last.pt without the optimiser's per-parameter state;
     a run resumes from it; a missing file or one without a training state is a one-line error (exit 2)."""
     from m23d.models import load_checkpoint, save_checkpoint
-    from m23d.train.carry import main as carry_main, write_lean_copy
+    from m23d.train.carry import main as carry_main
+    from m23d.train.carry import write_lean_copy
 
     cfg = TrainConfig(epochs=2, mask_strategy="srlm", **FAST)
     run = train(toy, tmp_path / "run", config="tiny", train_cfg=cfg.replace(max_steps=2))

@@ -1,4 +1,5 @@
 """SRLM: SMS picks the top-k of a constructed similarity map; the RL loss moves the policy the right way."""
+
 from __future__ import annotations
 
 import math
@@ -8,8 +9,15 @@ import pytest
 import torch
 
 from m23d.train.srlm import (
-    MaskPolicy, aggregated_logprob, policy_loss, random_masks, reward_from_loss, sample_masks,
-    similarity_masks, token_log_probs, topk_mask,
+    MaskPolicy,
+    aggregated_logprob,
+    policy_loss,
+    random_masks,
+    reward_from_loss,
+    sample_masks,
+    similarity_masks,
+    token_log_probs,
+    topk_mask,
 )
 
 

@@ -1,4 +1,5 @@
 """bench/tune_matching.py: the graph runs once per pair, every grid point is scored, bad --set values are refused."""
+
 import json
 
 import pytest
@@ -12,7 +13,9 @@ from m23d_infer.graph import MatcherGraph
 
 def test_parse_settings_types_values_and_refuses_unknown_fields():
     assert parse_matching_settings(["coarse_topk=2,3", "pnp_reprojection_px=4,8.5"]) == {
-        "coarse_topk": [2, 3], "pnp_reprojection_px": [4.0, 8.5]}
+        "coarse_topk": [2, 3],
+        "pnp_reprojection_px": [4.0, 8.5],
+    }
     for bad in (["coarse_top=2"], ["coarse_topk"], ["coarse_topk=a"], ["coarse_topk="]):
         with pytest.raises(ConfigError):
             parse_matching_settings(bad)
@@ -26,8 +29,22 @@ def test_tune_grid_runs_the_graph_once_per_pair(tiny_model_path, tmp_path, monke
     run = MatcherGraph.run
     monkeypatch.setattr(MatcherGraph, "run", lambda self, inputs: calls.append(1) or run(self, inputs))
     out = tmp_path / "t.json"
-    main(["--model", str(tiny_model_path), "--val", str(val), "--set", "coarse_topk=1,2",
-          "--set", "fine_topk=1,2", "--threads", "1", "--out", str(out)])
+    main(
+        [
+            "--model",
+            str(tiny_model_path),
+            "--val",
+            str(val),
+            "--set",
+            "coarse_topk=1,2",
+            "--set",
+            "fine_topk=1,2",
+            "--threads",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
     res = json.loads(out.read_text())
     assert len(res["results"]) == 4
     assert {tuple(r["setting"].values()) for r in res["results"]} == {(1, 1), (1, 2), (2, 1), (2, 2)}

@@ -6,6 +6,7 @@
 Training-only modules (MAE branches, policy) are saved under the checkpoint's
 ``train_state["aux_model"]`` and never reach the exported ONNX graph.
 """
+
 from m23d.train.config import MASK_STRATEGIES, RL_OBJECTIVES, TrainConfig
 
 __all__ = ["MASK_STRATEGIES", "RL_OBJECTIVES", "TrainConfig", "train", "TrainResult", "M23DTrainModel"]

@@ -6,6 +6,7 @@ same run except that Adam's moments start again from zero (with their bias corre
 
     python -m m23d.train.carry runs/lite-m23d/last.pt checkpoints/lite-m23d-last.pt
 """
+
 from __future__ import annotations
 
 import argparse

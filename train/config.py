@@ -4,10 +4,11 @@ The matcher's own sizes, radii and matching thresholds live in
 ``m23d_infer.config.MatcherConfig`` (never repeated here); this file holds only
 what training alone uses: the optimiser, the augmentation, the ground-truth
 radii and circle-loss settings (2D3D-MATR, ICCV 2023), and the training-only
-M23D parts (ID-MAE, SRLM; paper §III-B..D, DESIGN.md §4).
+M23D parts (ID-MAE, SRLM; paper §III-B..D, docs/DESIGN.md §4).
 
 Units: metres in 3-D, pixels in the image, radians for angles.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -53,11 +54,14 @@ class TrainConfig:
     seed: int = 0  # seeds weights, data order, augmentation, mask sampling
 
     # ---- data ----
-    points_cap: int | None = DEFAULT_MAX_POINTS  # stage-0 points kept after voxelisation (random subset), as the runtime
+    points_cap: int | None = (
+        DEFAULT_MAX_POINTS  # stage-0 points kept after voxelisation (random subset), as the runtime
+    )
     augment: bool = True  # rotation / translation / noise of the cloud (GT pose updated)
     aug_rotation_rad: float = 0.1 * math.pi / math.sqrt(3)  # max |angle| per axis, about the centroid
     aug_translation_std: float = 0.1 / math.sqrt(3)  # N(0, std) metres per axis
     aug_noise: float = 0.0025  # uniform +-noise (m) per coordinate
+    photometric: bool = False  # camera effects on the training images (m23d.train.photometric)
     calibration_pairs: int = 200  # training clouds used to calibrate the neighbour limits
     epoch_pairs: int | None = None  # pairs per epoch, drawn at random each epoch (None: the whole split)
     max_val_pairs: int | None = None  # cap the per-epoch validation, evenly spaced over the split (None: whole split)
@@ -128,7 +132,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.mask_strategy not in MASK_STRATEGIES:
-            raise ConfigError(f"unknown mask strategy {self.mask_strategy!r}; choose one of {', '.join(MASK_STRATEGIES)}")
+            raise ConfigError(
+                f"unknown mask strategy {self.mask_strategy!r}; choose one of {', '.join(MASK_STRATEGIES)}"
+            )
         if self.rl_objective not in RL_OBJECTIVES:
             raise ConfigError(f"unknown rl_objective {self.rl_objective!r}; choose one of {', '.join(RL_OBJECTIVES)}")
         if self.epoch_pairs is not None and self.epoch_pairs < 1:
@@ -182,8 +188,14 @@ class TrainConfig:
         A checkpoint can only be resumed with a config whose structure matches.
         """
         keys = (
-            "mask_strategy", "image_mae", "point_mae", "cross_modal", "mae_encoder_blocks",
-            "point_decoder_blocks", "image_decoder_self_blocks", "policy_hidden",
+            "mask_strategy",
+            "image_mae",
+            "point_mae",
+            "cross_modal",
+            "mae_encoder_blocks",
+            "point_decoder_blocks",
+            "image_decoder_self_blocks",
+            "policy_hidden",
         )
         return {k: getattr(self, k) for k in keys}
 

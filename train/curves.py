@@ -6,6 +6,7 @@ Three panels, x = optimiser step: the coarse and the fine circle loss (``train_l
 average over ``--smooth`` steps) and the validation Inlier Ratio (``val_log.jsonl``, %, once per epoch).
 A run's records folder (``docs/training/<run>``, its training log gzipped as ``train_log.jsonl.gz``) works as well.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,7 +60,7 @@ def run_series(run: str | Path, smooth: int) -> dict[str, tuple[np.ndarray, np.n
         v = np.array([r[key] for r in train], float)
         if len(v) >= smooth > 1:
             v = np.convolve(v, np.ones(smooth) / smooth, mode="valid")
-            out[key] = (steps[smooth - 1:], v)
+            out[key] = (steps[smooth - 1 :], v)
         else:
             out[key] = (steps, v)
     val_path = run / "val_log.jsonl"
@@ -95,8 +96,9 @@ def _panel(canvas, box, series, title):
     for t in np.linspace(xmin, xmax, 5):
         x, _ = to_px(t, ymin)
         cv2.line(canvas, (x, py0 + ph), (x, py0 + ph + 4), (0, 0, 0), 1)
-        cv2.putText(canvas, f"{t:.0f}", (x - 14, py0 + ph + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            canvas, f"{t:.0f}", (x - 14, py0 + ph + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA
+        )
     for k, (sx, sy) in enumerate(series):
         colour = COLOURS[k % len(COLOURS)]
         ok = np.isfinite(sy)
@@ -134,8 +136,9 @@ def _legend(canvas, y: int, names: list[str], places: list[tuple[int, int]]) -> 
         cv2.putText(canvas, name, (x + 30, yr + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
 
 
-def draw_curves(runs: list[str | Path], names: list[str] | None = None, smooth: int = 250,
-                panel_size: tuple[int, int] = (420, 300)) -> np.ndarray:
+def draw_curves(
+    runs: list[str | Path], names: list[str] | None = None, smooth: int = 250, panel_size: tuple[int, int] = (420, 300)
+) -> np.ndarray:
     """(H + R LEGEND_HEIGHT, 3 W, 3) uint8 BGR picture of the runs' curves: the panels (W x H each) side by
     side, R legend rows under them (as many as the names need)."""
     names = names or [Path(r).name for r in runs]

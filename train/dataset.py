@@ -16,6 +16,7 @@ Per pair (``PairDataset.load``), with the runtime's own preprocessing
 Randomness is a pure function of (seed, epoch, index): a resumed run draws
 exactly the same augmentations.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -25,17 +26,24 @@ from typing import Iterator
 import numpy as np
 import torch
 
+from m23d.train.config import TrainConfig
+from m23d.train.gt import (
+    CoarseGT,
+    FineGT,
+    ImageGeometry,
+    PointGeometry,
+    fine_correspondences,
+    image_geometry,
+    node_overlaps,
+    point_geometry,
+)
+from m23d.train.photometric import PhotometricConfig, augment_photometric
 from m23d_infer.config import MatcherConfig
 from m23d_infer.dataset import load_pair, metadata_root, read_metadata
 from m23d_infer.errors import ConfigError, DataError
 from m23d_infer.preprocess.image import prepare_image, resize_depth
 from m23d_infer.preprocess.patches import ImagePatches, PointPatches, image_node_valid, image_patches, partition_points
 from m23d_infer.preprocess.pyramid import PointPyramid, build_point_pyramid, voxel_downsample
-from m23d.train.config import TrainConfig
-from m23d.train.gt import (
-    CoarseGT, FineGT, ImageGeometry, PointGeometry, fine_correspondences, image_geometry, node_overlaps,
-    point_geometry,
-)
 
 __all__ = ["TrainSample", "PairDataset", "find_split", "rotation_matrix", "augmentation_transform"]
 
@@ -218,6 +226,9 @@ class PairDataset(torch.utils.data.Dataset):
 
         h, w = mcfg.image_size()
         prepared = prepare_image(pair.image, pair.K, (h, w))
+        if self.augment and tcfg.photometric:  # at the model's size (4-16x cheaper than at the camera's)
+            rgb = augment_photometric(prepared.rgb, PhotometricConfig(), self._rng(epoch, index, 2))
+            prepared = prepare_image(rgb, prepared.K, (h, w))
         depth = resize_depth(np.nan_to_num(pair.depth, nan=0.0), (h, w))
         pyramid = build_point_pyramid(points0, mcfg.points, self.neighbor_limits)
         point_patches = partition_points(pyramid.points[0], pyramid.points[-1], mcfg.patches)
@@ -225,7 +236,9 @@ class PairDataset(torch.utils.data.Dataset):
 
         img_geom = image_geometry(depth, prepared.K, mcfg.patches.pixel_stride, mcfg.patches.max_depth)
         pcd_geom = point_geometry(pyramid.points[0], prepared.K, T)
-        coarse = node_overlaps(img_geom, self.image_patches, pcd_geom, point_patches, tcfg.gt_radius_3d, tcfg.gt_radius_2d)
+        coarse = node_overlaps(
+            img_geom, self.image_patches, pcd_geom, point_patches, tcfg.gt_radius_3d, tcfg.gt_radius_2d
+        )
         fine = fine_correspondences(img_geom, pcd_geom, tcfg.gt_radius_3d, tcfg.gt_radius_2d)
 
         def tens(arrays):

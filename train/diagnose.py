@@ -19,6 +19,7 @@ training ground truth (``m23d.train.gt``):
   outer ring (a descriptor that only varies smoothly puts it there);
 * descriptor spread: mean cosine between random image pixels, random points, GT pairs and random pairs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,9 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from m23d.train.report_cli import run_report
 from m23d_infer.metrics import MetricConfig, inlier_ratio
 from m23d_infer.postprocess.matching import CoarseMatches, coarse_match, fine_match
-from m23d.train.report_cli import run_report
 
 __all__ = ["diagnose", "main", "surface_variation", "format_report"]
 
@@ -45,8 +46,9 @@ def _fine_ir(sample, fine, threshold: float) -> float:
 
 
 def _subset(c: CoarseMatches, keep: np.ndarray) -> CoarseMatches:
-    return dataclasses.replace(c, img_nodes=c.img_nodes[keep], pcd_nodes=c.pcd_nodes[keep], scores=c.scores[keep],
-                               distances=c.distances[keep])
+    return dataclasses.replace(
+        c, img_nodes=c.img_nodes[keep], pcd_nodes=c.pcd_nodes[keep], scores=c.scores[keep], distances=c.distances[keep]
+    )
 
 
 def _random_pick_ir(sample, pairs: CoarseMatches, rng: np.random.Generator, threshold: float, n: int = 2000) -> float:
@@ -90,8 +92,16 @@ def surface_variation(points: torch.Tensor, neighbors: torch.Tensor) -> torch.Te
     return (eig[:, 0] / eig.sum(1).clamp(min=1e-12)).to(points.dtype)
 
 
-def _locality(sample, img_fine: torch.Tensor, pcd_fine: torch.Tensor, window: int, threshold: float,
-              rng: np.random.Generator, n: int = 500, structure: float = 0.05) -> dict:
+def _locality(
+    sample,
+    img_fine: torch.Tensor,
+    pcd_fine: torch.Tensor,
+    window: int,
+    threshold: float,
+    rng: np.random.Generator,
+    n: int = 500,
+    structure: float = 0.05,
+) -> dict:
     d, h, w = img_fine.shape[1:]
     feats = img_fine.reshape(d, -1).t()
     px, pt = sample.fine_gt.pixels, sample.fine_gt.points
@@ -136,8 +146,9 @@ def _locality(sample, img_fine: torch.Tensor, pcd_fine: torch.Tensor, window: in
 
 
 @torch.no_grad()
-def diagnose(checkpoint: str | Path, metadata: str | Path, pairs: int = 20, window: int = 5, seed: int = 0,
-             progress: bool = True) -> dict:
+def diagnose(
+    checkpoint: str | Path, metadata: str | Path, pairs: int = 20, window: int = 5, seed: int = 0, progress: bool = True
+) -> dict:
     """The diagnostics of the module docstring, averaged over ``pairs`` pairs of ``metadata``.
 
     Args:
@@ -182,15 +193,21 @@ def diagnose(checkpoint: str | Path, metadata: str | Path, pairs: int = 20, wind
             row["coarse_top1_chance"] = float(np.mean(per_row / max(int(pcd_valid.sum()), 1)))
         mats = [imf.numpy()[0], pf.numpy()]
         if true_pair.any():
-            row["fine_ir_in_true_matches"] = _fine_ir(s, fine_match(*mats, _subset(c, true_pair), s.image_patches,
-                                                                   s.point_patches, cfg.matching), thr)
+            row["fine_ir_in_true_matches"] = _fine_ir(
+                s, fine_match(*mats, _subset(c, true_pair), s.image_patches, s.point_patches, cfg.matching), thr
+            )
         overlap = torch.minimum(g.img_overlaps, g.pcd_overlaps).numpy()
         sel = overlap > tcfg.coarse_positive_overlap
         if sel.any():
-            oracle = CoarseMatches(g.img_nodes.numpy()[sel], g.pcd_nodes.numpy()[sel], overlap[sel].astype(np.float64),
-                                   1.0 - overlap[sel].astype(np.float64))
-            row["fine_ir_in_oracle"] = _fine_ir(s, fine_match(*mats, oracle, s.image_patches, s.point_patches,
-                                                              cfg.matching), thr)
+            oracle = CoarseMatches(
+                g.img_nodes.numpy()[sel],
+                g.pcd_nodes.numpy()[sel],
+                overlap[sel].astype(np.float64),
+                1.0 - overlap[sel].astype(np.float64),
+            )
+            row["fine_ir_in_oracle"] = _fine_ir(
+                s, fine_match(*mats, oracle, s.image_patches, s.point_patches, cfg.matching), thr
+            )
             row["fine_ir_random_pick"] = _random_pick_ir(s, oracle, rng, thr)
         row.update(_locality(s, imf, pf, window, thr, rng))
         d = imf.shape[1]
@@ -208,29 +225,39 @@ def diagnose(checkpoint: str | Path, metadata: str | Path, pairs: int = 20, wind
             print(f"[diagnose] {i + 1}/{len(ds)}", file=sys.stderr, flush=True)
     keys = sorted({k for r in rows for k in r})
     mean = {k: float(np.nanmean([r.get(k, np.nan) for r in rows])) for k in keys}
-    return {"checkpoint": str(checkpoint), "metadata": str(metadata), "pairs": len(rows), "window": window,
-            "mean": mean, "per_pair": rows}
+    return {
+        "checkpoint": str(checkpoint),
+        "metadata": str(metadata),
+        "pairs": len(rows),
+        "window": window,
+        "mean": mean,
+        "per_pair": rows,
+    }
 
 
 def format_report(report: dict) -> str:
     m = report["mean"]
     pct = lambda k: f"{100 * m[k]:.1f} %" if k in m else "-"  # noqa: E731
     num = lambda k: f"{m[k]:.3f}" if k in m else "-"  # noqa: E731
-    return "\n".join([
-        f"{report['checkpoint']} on {report['pairs']} pairs of {report['metadata']}",
-        f"coarse: precision {pct('coarse_precision')}, top-1 hit {pct('coarse_top1')} (chance {pct('coarse_top1_chance')})",
-        f"fine IR: in true coarse matches {pct('fine_ir_in_true_matches')}, in GT node pairs {pct('fine_ir_in_oracle')}"
-        f" (random pick {pct('fine_ir_random_pick')})",
-        f"fine locality (+-{report['window']} px): best pixel right {pct('local_top1')} (random pixel "
-        f"{pct('local_chance')}); cosine range in the window {num('window_cos_range')}",
-        f"  planar points: {pct('local_top1_planar')} (random {pct('local_chance_planar')}); points with 3-D "
-        f"structure ({pct('structured_fraction')} of them): {pct('local_top1_structured')} (random "
-        f"{pct('local_chance_structured')})",
-        f"  best pixel on the window's outer ring {pct('local_best_on_border')} (random {pct('local_border_chance')});"
-        f" mean-profile peak at (dy, dx) = ({num('profile_peak_dy')}, {num('profile_peak_dx')}) px",
-        f"mean cosine: image-image {num('cos_img_img')}, point-point {num('cos_pcd_pcd')}, GT pairs "
-        f"{num('cos_gt_pairs')}, random pairs {num('cos_random_pairs')}",
-    ])
+    return "\n".join(
+        [
+            f"{report['checkpoint']} on {report['pairs']} pairs of {report['metadata']}",
+            f"coarse: precision {pct('coarse_precision')}, top-1 hit {pct('coarse_top1')} "
+            f"(chance {pct('coarse_top1_chance')})",
+            f"fine IR: in true coarse matches {pct('fine_ir_in_true_matches')}, "
+            f"in GT node pairs {pct('fine_ir_in_oracle')} (random pick {pct('fine_ir_random_pick')})",
+            f"fine locality (+-{report['window']} px): best pixel right {pct('local_top1')} (random pixel "
+            f"{pct('local_chance')}); cosine range in the window {num('window_cos_range')}",
+            f"  planar points: {pct('local_top1_planar')} (random {pct('local_chance_planar')}); points with 3-D "
+            f"structure ({pct('structured_fraction')} of them): {pct('local_top1_structured')} (random "
+            f"{pct('local_chance_structured')})",
+            f"  best pixel on the window's outer ring {pct('local_best_on_border')} "
+            f"(random {pct('local_border_chance')}); mean-profile peak at "
+            f"(dy, dx) = ({num('profile_peak_dy')}, {num('profile_peak_dx')}) px",
+            f"mean cosine: image-image {num('cos_img_img')}, point-point {num('cos_pcd_pcd')}, GT pairs "
+            f"{num('cos_gt_pairs')}, random pairs {num('cos_random_pairs')}",
+        ]
+    )
 
 
 def main(argv=None) -> int:

@@ -8,6 +8,7 @@ val split, and prints both, with their difference. A training loss that falls wh
 not says little by itself (the training loss is measured with augmentation and masking); this compares
 like with like.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,7 +41,9 @@ def generalisation(checkpoint: str | Path, data: str | Path, pairs: int = 60, sp
     model = M23DTrainModel(ck.matcher, cfg, tcfg)
     report: dict = {"step": (ck.train_state or {}).get("step"), "pairs": pairs}
     for split in splits:
-        ds = PairDataset(require_split(data, split), cfg, tcfg, neighbor_limits=ck.neighbor_limits, augment=False, max_pairs=pairs)
+        ds = PairDataset(
+            require_split(data, split), cfg, tcfg, neighbor_limits=ck.neighbor_limits, augment=False, max_pairs=pairs
+        )
         report[split] = validate(model, ds, torch.device("cpu"), tcfg.val_use_depth, tcfg.seed)
     return report
 

@@ -18,6 +18,7 @@ Frames: ``T_cam_from_cloud`` maps cloud points into the camera frame
 (x_cam = R p + t). Pixels: OpenCV convention, integer (u, v) = pixel centre,
 u = fx X/Z + cx. Depth in metres at the model resolution (0 or NaN = missing).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,8 +32,14 @@ from m23d_infer.preprocess.patches import ImagePatches, PointPatches
 FAR_PIXEL = 1e8
 
 __all__ = [
-    "CoarseGT", "FineGT", "ImageGeometry", "PointGeometry", "image_geometry", "point_geometry",
-    "node_overlaps", "fine_correspondences",
+    "CoarseGT",
+    "FineGT",
+    "ImageGeometry",
+    "PointGeometry",
+    "image_geometry",
+    "point_geometry",
+    "node_overlaps",
+    "fine_correspondences",
 ]
 
 

@@ -13,16 +13,23 @@ least one positive and one negative only) and the two means are averaged.
 Feature distances are Euclidean, ``sqrt(2 - 2 cos)`` of L2-normalised
 descriptors, in [0, 2].
 """
+
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 
-from m23d_infer.errors import ConfigError
 from m23d.train.config import TrainConfig
 from m23d.train.gt import CoarseGT, FineGT, ImageGeometry, PointGeometry
+from m23d_infer.errors import ConfigError
 
-__all__ = ["weighted_circle_loss", "feature_distances", "coarse_matching_loss", "fine_matching_loss", "sample_fine_pairs"]
+__all__ = [
+    "weighted_circle_loss",
+    "feature_distances",
+    "coarse_matching_loss",
+    "fine_matching_loss",
+    "sample_fine_pairs",
+]
 
 
 def weighted_circle_loss(
@@ -110,10 +117,15 @@ def coarse_matching_loss(
     neg = max_ov < cfg.coarse_negative_overlap
     scales = torch.sqrt(min_ov * pos.float())
     return weighted_circle_loss(
-        pos, neg, dists,
-        cfg.coarse_positive_margin, cfg.coarse_negative_margin,
-        cfg.coarse_positive_optimal, cfg.coarse_negative_optimal,
-        cfg.coarse_log_scale, pos_scales=scales,
+        pos,
+        neg,
+        dists,
+        cfg.coarse_positive_margin,
+        cfg.coarse_negative_margin,
+        cfg.coarse_positive_optimal,
+        cfg.coarse_negative_optimal,
+        cfg.coarse_log_scale,
+        pos_scales=scales,
     )
 
 
@@ -164,8 +176,12 @@ def fine_matching_loss(
     neg = (d3 > cfg.fine_negative_radius_3d) | (d2 > cfg.fine_negative_radius_2d)
     dists = feature_distances(img_feats, pcd_feats)
     return weighted_circle_loss(
-        pos, neg, dists,
-        cfg.fine_positive_margin, cfg.fine_negative_margin,
-        cfg.fine_positive_optimal, cfg.fine_negative_optimal,
+        pos,
+        neg,
+        dists,
+        cfg.fine_positive_margin,
+        cfg.fine_negative_margin,
+        cfg.fine_positive_optimal,
+        cfg.fine_negative_optimal,
         cfg.fine_log_scale,
     )

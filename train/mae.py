@@ -26,6 +26,7 @@ tokens f_p1 (N, C) at the last pyramid stage (the coarse nodes).
 
 Shapes: batch size 1, tokens are 2-D (T, C) / (N, C).
 """
+
 from __future__ import annotations
 
 import math

@@ -1,4 +1,5 @@
 """The shared ending of the report tools' command lines (``diagnose``, ``generalisation``)."""
+
 from __future__ import annotations
 
 import json

@@ -24,6 +24,7 @@ default ``rl_objective="corrected"`` minimises L_t = +logprob * R instead
 the negative log-likelihoods with its sign fixed), which raises the
 likelihood of rewarded masks. ``rl_objective="paper"`` keeps the literal form.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,8 +35,16 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
-    "SMSResult", "similarity_masks", "random_masks", "topk_mask", "MaskPolicy", "sample_masks",
-    "token_log_probs", "aggregated_logprob", "policy_loss", "reward_from_loss",
+    "SMSResult",
+    "similarity_masks",
+    "random_masks",
+    "topk_mask",
+    "MaskPolicy",
+    "sample_masks",
+    "token_log_probs",
+    "aggregated_logprob",
+    "policy_loss",
+    "reward_from_loss",
 ]
 
 _EPS = 1e-6
@@ -181,7 +190,9 @@ def reward_from_loss(matching_loss: torch.Tensor | float, delta: float) -> float
     return 1.0 / (value + delta)
 
 
-def policy_loss(logp_img: torch.Tensor, logp_pcd: torch.Tensor, reward: float, objective: str = "corrected") -> torch.Tensor:
+def policy_loss(
+    logp_img: torch.Tensor, logp_pcd: torch.Tensor, reward: float, objective: str = "corrected"
+) -> torch.Tensor:
     """L_t from the per-token log-probabilities of the sampled masks and the (baselined) reward.
 
     objective "paper": L_t = -logprob * R (literal; lowers the likelihood of rewarded masks).

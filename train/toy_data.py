@@ -13,6 +13,7 @@ Layout written under ``root``::
     scene-XXX/camera-intrinsics.txt
     scene-XXX/frame-YYY.color.png, frame-YYY.depth.png, cloud-YYY.npy
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -147,14 +148,16 @@ def write_box_room_split(
         cv2.imwrite(str(root / f"{stem}.depth.png"), np.clip(np.rint(depth * 1000), 0, 65535).astype(np.uint16))
         atomic_save_npy(root / f"{scene}/cloud-{i:03d}.npy", cloud.astype(np.float32))
         T_cw = np.linalg.inv(T_wc)
-        splits[split].append({
-            "scene_name": scene,
-            "image_file": f"{stem}.color.png",
-            "depth_file": f"{stem}.depth.png",
-            "cloud_file": f"{scene}/cloud-{i:03d}.npy",
-            "overlap": 1.0,
-            "cloud_to_image": T_cw,
-        })
+        splits[split].append(
+            {
+                "scene_name": scene,
+                "image_file": f"{stem}.color.png",
+                "depth_file": f"{stem}.depth.png",
+                "cloud_file": f"{scene}/cloud-{i:03d}.npy",
+                "overlap": 1.0,
+                "cloud_to_image": T_cw,
+            }
+        )
     meta = root / "metadata"
     meta.mkdir(parents=True, exist_ok=True)
     for name, entries in splits.items():

@@ -4,7 +4,7 @@
     result = train("data/synth-v1/metadata", "runs/small", config="small",
                    train_cfg=TrainConfig(epochs=40, mask_strategy="srlm"))
 
-What it does (issue 4, DESIGN.md §4):
+What it does (docs/DESIGN.md §4):
 
 * reads ``<data>/train.pkl`` (or ``<data>/metadata/train.pkl``) and, when present,
   ``val.pkl``; refuses an empty split, an unknown config name, or a resume from
@@ -25,6 +25,7 @@ What it does (issue 4, DESIGN.md §4):
 * stops with ``TrainingError`` naming the step and the loss term when a loss
   goes NaN/Inf, after writing the last good state to ``<out>/last.pt``.
 """
+
 from __future__ import annotations
 
 import json
@@ -42,6 +43,11 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from m23d.models import build_matcher, load_checkpoint, save_checkpoint
+from m23d.train.config import TrainConfig
+from m23d.train.dataset import PairDataset, find_split, require_split
+from m23d.train.losses import coarse_matching_loss
+from m23d.train.wrapper import LOSS_TERMS, M23DTrainModel, StepContext, finite_terms
 from m23d_infer.config import MatcherConfig, get_config
 from m23d_infer.errors import ConfigError, TrainingError
 from m23d_infer.metrics import aggregate, pair_metrics
@@ -49,14 +55,15 @@ from m23d_infer.postprocess.matching import coarse_match, fine_match
 from m23d_infer.postprocess.pnp import solve_pnp
 from m23d_infer.preprocess.pyramid import calibrate_neighbor_limits
 from m23d_infer.progress import progress_bar
-from m23d.models import build_matcher, load_checkpoint, save_checkpoint
-from m23d.train.config import TrainConfig
-from m23d.train.dataset import PairDataset, find_split, require_split
-from m23d.train.losses import coarse_matching_loss
-from m23d.train.wrapper import LOSS_TERMS, M23DTrainModel, StepContext, finite_terms
 
 __all__ = [
-    "train", "TrainResult", "validate", "make_optimizer", "resolve_device", "resumed_train_config", "TRAIN_STATE_VERSION",
+    "train",
+    "TrainResult",
+    "validate",
+    "make_optimizer",
+    "resolve_device",
+    "resumed_train_config",
+    "TRAIN_STATE_VERSION",
 ]
 
 #: Version of the train_state layout inside checkpoints.
@@ -90,7 +97,7 @@ class TrainResult:
 
 
 def resolve_device(name: str) -> torch.device:
-    """"auto" -> CUDA when available else CPU; anything else as given (ConfigError when unavailable)."""
+    """ "auto" -> CUDA when available else CPU; anything else as given (ConfigError when unavailable)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -138,8 +145,13 @@ def _epoch_samples(ds: PairDataset, indices: np.ndarray, epoch: int, num_workers
     if num_workers <= 0:
         return (ds.load(int(i), epoch) for i in indices)
     loader = torch.utils.data.DataLoader(
-        _OrderedPairs(ds, indices, epoch), batch_size=None, shuffle=False, num_workers=num_workers,
-        collate_fn=_as_is, worker_init_fn=_one_thread_worker, prefetch_factor=2,
+        _OrderedPairs(ds, indices, epoch),
+        batch_size=None,
+        shuffle=False,
+        num_workers=num_workers,
+        collate_fn=_as_is,
+        worker_init_fn=_one_thread_worker,
+        prefetch_factor=2,
     )
     return iter(loader)
 
@@ -196,8 +208,14 @@ def validate(
             coarse = coarse_match(
                 img_coarse.cpu().numpy(), pcd_coarse.cpu().numpy(), img_valid, s.point_patches.node_valid, cfg.matching
             )
-            fine = fine_match(img_fine[0].cpu().numpy(), pcd_fine.cpu().numpy(), coarse, s.image_patches,
-                              s.point_patches, cfg.matching)
+            fine = fine_match(
+                img_fine[0].cpu().numpy(),
+                pcd_fine.cpu().numpy(),
+                coarse,
+                s.image_patches,
+                s.point_patches,
+                cfg.matching,
+            )
             points0 = s.pyramid.points[0]
             matched = points0[fine.point_indices]
             pnp = solve_pnp(fine.pixels, matched, s.K, None, cfg.matching, seed)
@@ -208,8 +226,13 @@ def validate(
         model.train(was_training)
     _, mean = aggregate(scenes, metrics)
     return {
-        "pairs": float(mean.pairs), "IR": mean.ir, "FMR": mean.fmr, "RR": mean.rr,
-        "RRE_deg": mean.rre_deg, "RTE_m": mean.rte_m, "val_L_coarse": float(np.mean(losses)),
+        "pairs": float(mean.pairs),
+        "IR": mean.ir,
+        "FMR": mean.fmr,
+        "RR": mean.rr,
+        "RRE_deg": mean.rre_deg,
+        "RTE_m": mean.rte_m,
+        "val_L_coarse": float(np.mean(losses)),
         "correspondences": float(np.mean([m.num_correspondences for m in metrics])),
     }
 
@@ -262,7 +285,14 @@ def _stop_requests():
 
 
 def _save(
-    out: Path, model: M23DTrainModel, limits, tcfg: TrainConfig, opt, sched, prog: _Progress, provenance: dict,
+    out: Path,
+    model: M23DTrainModel,
+    limits,
+    tcfg: TrainConfig,
+    opt,
+    sched,
+    prog: _Progress,
+    provenance: dict,
     keep_step_file: bool = True,
 ) -> Path:
     train_state = {
@@ -278,10 +308,14 @@ def _save(
         "rng": _rng_state(),
     }
     prov = dict(provenance)
-    prov.update({
-        "steps": prog.step, "epochs_completed": prog.epoch, "mask_strategy": tcfg.mask_strategy,
-        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    })
+    prov.update(
+        {
+            "steps": prog.step,
+            "epochs_completed": prog.epoch,
+            "mask_strategy": tcfg.mask_strategy,
+            "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+    )
     prov["total_steps"] = prog.step + init_steps(provenance)
     last = out / LAST
     save_checkpoint(last, model.matcher, limits, provenance=prov, train_state=train_state)  # atomic
@@ -317,7 +351,14 @@ def _resume_path(resume: str | os.PathLike) -> Path:
 
 #: TrainConfig fields a resume may change (the rest must equal the checkpoint's).
 RESUME_OVERRIDABLE = (
-    "epochs", "max_steps", "checkpoint_every", "keep_checkpoints", "device", "num_threads", "num_workers", "progress",
+    "epochs",
+    "max_steps",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "device",
+    "num_threads",
+    "num_workers",
+    "progress",
     "max_val_pairs",
 )
 
@@ -357,6 +398,22 @@ def _load_training_heads(model: "M23DTrainModel", init, init_from) -> str:
     except RuntimeError:
         return f"started from the matcher of {init_from}; its MAE/RL parts differ from this run's (fresh ones)"
     return f"started from the matcher and MAE/RL weights of {init_from} (new optimiser, schedule and step count)"
+
+
+def copy_matching_weights(
+    src: torch.nn.Module, dst: torch.nn.Module, skip: tuple[str, ...] = ()
+) -> tuple[int, list[str]]:
+    """Copy every ``src`` tensor whose name and shape ``dst`` shares, except names starting with a ``skip``
+    prefix; returns (number copied, dst names not copied)."""
+    source = {k: v for k, v in src.state_dict().items() if not k.startswith(skip)} if skip else src.state_dict()
+    target = dst.state_dict()
+    same = {k: v for k, v in source.items() if k in target and target[k].shape == v.shape}
+    dst.load_state_dict({**target, **same})
+    return len(same), sorted(set(target) - set(same))
+
+
+def _prefixes(names: list[str], depth: int = 2) -> str:
+    return ", ".join(sorted({".".join(n.split(".")[:depth]) for n in names})) or "none"
 
 
 def restore_training_state(ckpt, model: "M23DTrainModel", opt, sched) -> _Progress:
@@ -408,6 +465,7 @@ def train(
     resume: str | os.PathLike | None = None,
     log: Callable[[str], None] | None = None,
     init_from: str | os.PathLike | None = None,
+    init_partial: bool = False,
 ) -> TrainResult:
     """Train (or continue training) the matcher with the full M23D objective.
 
@@ -426,6 +484,9 @@ def train(
             e.g. on more data or with another schedule): the matcher, its neighbour limits and,
             when this run trains the same MAE/RL parts, their weights; a fresh optimiser,
             schedule and step count, and any ``train_cfg``. The run's provenance records it.
+        init_partial: with ``init_from``, the requested network may differ from the checkpoint's (e.g. another
+            image encoder): every tensor whose name and shape match is copied, the rest starts fresh
+            (a pretrained encoder from its wheel). The point side must be the same (its neighbour limits carry).
 
     Returns:
         TrainResult.
@@ -447,18 +508,25 @@ def train(
     val_pkl = find_split(data, "val")
 
     if resume is not None and init_from is not None:
-        raise ConfigError("pass either resume (continue a run) or init_from (start a new run from its weights), not both")
+        raise ConfigError(
+            "pass either resume (continue a run) or init_from (start a new run from its weights), not both"
+        )
     ckpt = init = None
     if init_from is not None:
         init_path = _resume_path(init_from)
         init = load_checkpoint(init_path)
-        _check_same_network(init, cfg, "start from")
+        if not init_partial:
+            _check_same_network(init, cfg, "start from")
+        elif init.config.points != cfg.points:
+            raise ConfigError(f"cannot start partly from {init_path}: its point backbone differs from {cfg.name!r}'s")
     if resume is not None:
         ckpt = load_checkpoint(_resume_path(resume))
         _check_same_network(ckpt, cfg, "resume")
         ts = ckpt.train_state
         if not isinstance(ts, dict) or "train_config" not in ts or ts.get("version") != TRAIN_STATE_VERSION:
-            raise ConfigError("cannot resume: the checkpoint holds no (compatible) training state; it can only be exported")
+            raise ConfigError(
+                "cannot resume: the checkpoint holds no (compatible) training state; it can only be exported"
+            )
         tcfg = _merge_resumed(TrainConfig.from_dict(ts["train_config"]), train_cfg)
     say = log or ((lambda m: print(m, file=sys.stderr)) if tcfg.progress else (lambda m: None))
 
@@ -478,7 +546,21 @@ def train(
         torch.set_num_threads(int(tcfg.num_threads))
     torch.manual_seed(tcfg.seed)
     random.seed(tcfg.seed)
-    matcher = ckpt.matcher if ckpt is not None else init.matcher if init is not None else build_matcher(cfg)
+    if ckpt is not None:
+        matcher = ckpt.matcher
+    elif init is not None and not init_partial:
+        matcher = init.matcher
+    else:
+        matcher = build_matcher(cfg, pretrained=True)
+        if init is not None:
+            # another image encoder: none of its tensors carry over, unless it extends the checkpoint's
+            same_family = cfg.image.encoder.startswith(init.config.image.encoder)
+            skip = () if init.config.image == cfg.image or same_family else ("image_backbone.",)
+            copied, fresh = copy_matching_weights(init.matcher, matcher, skip=skip)
+            say(
+                f"copied {copied} tensors from {init_from}; {len(fresh)} are this network's own "
+                f"(pretrained or fresh: {_prefixes(fresh)})"
+            )
     # the network is the checkpoint's; the inference-time matching settings (acceptance rule, PnP, ...) are the
     # requested config's, so that they travel with the new checkpoints and the models exported from them
     matcher.cfg = matcher.cfg.replace(matching=cfg.matching)
@@ -531,9 +613,10 @@ def train(
         return _save(out, model, limits, tcfg, opt, sched, prog, provenance, keep_step_file)
 
     interrupted = False
-    with _stop_requests() as stop, progress_bar(
-        total=total_steps, desc=f"train {cfg.name}", unit="step", enabled=tcfg.progress
-    ) as bar:
+    with (
+        _stop_requests() as stop,
+        progress_bar(total=total_steps, desc=f"train {cfg.name}", unit="step", enabled=tcfg.progress) as bar,
+    ):
         bar.update(min(prog.step, total_steps))
         while prog.epoch < tcfg.epochs and prog.step < total_steps and not interrupted:
             order = _epoch_order(tcfg.seed, prog.epoch, len(train_ds))[:n]
@@ -558,8 +641,11 @@ def train(
                         bad = "gradient"
                 if bad is not None:
                     path = save(keep_step_file=False)
-                    what = "a gradient became NaN/Inf" if bad == "gradient" else (
-                        f"loss term {bad!r} became {float(result.terms[bad].detach())}")
+                    what = (
+                        "a gradient became NaN/Inf"
+                        if bad == "gradient"
+                        else (f"loss term {bad!r} became {float(result.terms[bad].detach())}")
+                    )
                     raise TrainingError(
                         f"{what} at step {prog.step} (epoch {prog.epoch}, pair {index} {sample.scene_name}); the last "
                         f"good state (after step {prog.step}) is saved in {path}"
@@ -574,8 +660,15 @@ def train(
                 dt = time.perf_counter() - t0
                 step_times.append(dt)
                 last_terms = _to_float_dict(result.terms)
-                row = {"step": prog.step, "epoch": prog.epoch, "pair": index, "lr": opt.param_groups[0]["lr"],
-                       "seconds": dt, **last_terms, **result.stats}
+                row = {
+                    "step": prog.step,
+                    "epoch": prog.epoch,
+                    "pair": index,
+                    "lr": opt.param_groups[0]["lr"],
+                    "seconds": dt,
+                    **last_terms,
+                    **result.stats,
+                }
                 with open(train_log, "a") as f:
                     f.write(json.dumps(row) + "\n")
                 bar.update(1)

@@ -26,6 +26,7 @@ One step (paper eq. 13, Algorithm 1):
    R = 1/(L_i + delta); L_t from the sampled masks' log-probabilities.
 5. L = g1 L_imae + g2 L_pmae + g3 L_t + g4 L_d.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,14 +35,20 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from m23d_infer.config import MatcherConfig
 from m23d.train.config import TrainConfig
 from m23d.train.dataset import TrainSample
 from m23d.train.losses import coarse_matching_loss, fine_matching_loss, sample_fine_pairs
 from m23d.train.mae import ImageMAE, PointMAE
 from m23d.train.srlm import (
-    MaskPolicy, policy_loss, random_masks, reward_from_loss, sample_masks, similarity_masks, token_log_probs,
+    MaskPolicy,
+    policy_loss,
+    random_masks,
+    reward_from_loss,
+    sample_masks,
+    similarity_masks,
+    token_log_probs,
 )
+from m23d_infer.config import MatcherConfig
 
 __all__ = ["M23DTrainModel", "StepContext", "StepOutput", "LOSS_TERMS"]
 
@@ -100,17 +107,28 @@ class M23DTrainModel(nn.Module):
         self.aux = nn.ModuleDict()
         if train_cfg.uses_mae and train_cfg.point_mae:
             self.aux["point_mae"] = PointMAE(
-                t.d_model, t.num_heads, t.ffn_dim, train_cfg.mae_encoder_blocks, train_cfg.point_decoder_blocks,
+                t.d_model,
+                t.num_heads,
+                t.ffn_dim,
+                train_cfg.mae_encoder_blocks,
+                train_cfg.point_decoder_blocks,
                 train_cfg.mae_local_k,
             )
         if train_cfg.uses_mae and train_cfg.image_mae:
             self.aux["image_mae"] = ImageMAE(
-                t.d_model, t.num_heads, t.ffn_dim, train_cfg.mae_encoder_blocks, train_cfg.image_decoder_self_blocks,
-                train_cfg.mae_local_k, cross_modal=train_cfg.cross_modal,
+                t.d_model,
+                t.num_heads,
+                t.ffn_dim,
+                train_cfg.mae_encoder_blocks,
+                train_cfg.image_decoder_self_blocks,
+                train_cfg.mae_local_k,
+                cross_modal=train_cfg.cross_modal,
             )
         if train_cfg.uses_policy:
             self.aux["policy"] = MaskPolicy(
-                t.coarse_dim, train_cfg.policy_hidden, use_similarity=train_cfg.mask_strategy == "srlm",
+                t.coarse_dim,
+                train_cfg.policy_hidden,
+                use_similarity=train_cfg.mask_strategy == "srlm",
                 prior_logit=train_cfg.policy_prior_logit,
             )
 
@@ -136,7 +154,8 @@ class M23DTrainModel(nn.Module):
         zero = l_d.new_zeros(())
         terms = {"L_d": l_d, "L_coarse": l_coarse, "L_fine": l_fine, "L_pmae": zero, "L_imae": zero, "L_t": zero}
         stats: dict[str, float] = {
-            "gt_coarse": float(len(sample.coarse_gt)), "gt_fine": float(len(sample.fine_gt)),
+            "gt_coarse": float(len(sample.coarse_gt)),
+            "gt_fine": float(len(sample.fine_gt)),
         }
         reward = None
         if tc.uses_mae:

@@ -11,10 +11,20 @@ Modules, in data-flow order:
     render      the ray-cast renderer
     writer      scenes -> 7-Scenes raw layout on disk
 """
+
 from m23d.data.synth.camera import intrinsics_for_size
 from m23d.data.synth.sensor import ColourSensorConfig, DepthSensorConfig
 from m23d.data.synth.trajectory import TrajectoryConfig
 from m23d.data.synth.writer import SynthConfig, build_scene, render_scene, scene_seeds, synthesize
 
-__all__ = ["SynthConfig", "DepthSensorConfig", "ColourSensorConfig", "TrajectoryConfig", "intrinsics_for_size",
-           "build_scene", "render_scene", "scene_seeds", "synthesize"]
+__all__ = [
+    "SynthConfig",
+    "DepthSensorConfig",
+    "ColourSensorConfig",
+    "TrajectoryConfig",
+    "intrinsics_for_size",
+    "build_scene",
+    "render_scene",
+    "scene_seeds",
+    "synthesize",
+]

@@ -6,6 +6,7 @@ Pixel (u, v) with integer u, v is the *centre* of the pixel in column u, row v;
 distance Open3D returns is the z-depth. (Open3D's ``create_rays_pinhole`` shoots
 through u + 0.5, v + 0.5 instead; its rays equal ours when given cx + 0.5, cy + 0.5.)
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -9,6 +9,7 @@ Frames and units: world frame z-up, metres. Texture coordinates are in metres
 along the surface (the material decides how many metres one texture repeat
 covers), so a texture keeps its physical scale whatever the primitive's size.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -57,7 +58,9 @@ class MeshBuilder:
         self._uvs.append(uvs)
         self._mats.append(np.broadcast_to(np.asarray(material, np.int32), (len(corners),)).copy())
 
-    def add_quad(self, origin, axis_u, axis_v, size_u: float, size_v: float, material: int, uv_offset=(0.0, 0.0)) -> None:
+    def add_quad(
+        self, origin, axis_u, axis_v, size_u: float, size_v: float, material: int, uv_offset=(0.0, 0.0)
+    ) -> None:
         """A rectangle ``origin + a*axis_u + b*axis_v`` for a in [0, size_u], b in [0, size_v].
 
         ``axis_u``/``axis_v`` are unit vectors; the texture's u runs along axis_u and its
@@ -126,7 +129,9 @@ def box(size, material, uv_offset=(0.0, 0.0), face_materials: dict | None = None
     return b
 
 
-def cylinder(radius: float, height: float, material, segments: int = 16, caps: bool = True, cap_material=None) -> MeshBuilder:
+def cylinder(
+    radius: float, height: float, material, segments: int = 16, caps: bool = True, cap_material=None
+) -> MeshBuilder:
     """A vertical cylinder around the z axis, bottom at z = 0."""
     b = MeshBuilder()
     a = np.linspace(0.0, 2 * np.pi, segments + 1)
@@ -169,7 +174,9 @@ def sphere(radius: float, material, segments: int = 12, rings: int = 8) -> MeshB
     return b
 
 
-def wall_with_opening(origin, axis_u, length: float, height: float, material, opening=None, uv_offset=(0.0, 0.0)) -> MeshBuilder:
+def wall_with_opening(
+    origin, axis_u, length: float, height: float, material, opening=None, uv_offset=(0.0, 0.0)
+) -> MeshBuilder:
     """A vertical wall quad (texture up = +z) with an optional rectangular hole.
 
     Args:

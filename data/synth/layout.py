@@ -7,6 +7,7 @@ objects on the furniture's surfaces (boxes, cans, mugs, balls), pictures on the
 walls and a rug. World frame: z up, the floor at z = 0, the room spanning
 [0, W] x [0, D] x [0, H] (m).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -31,13 +32,19 @@ class Footprint:
     def contains(self, xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
         xy = np.atleast_2d(xy)
         return (
-            (xy[:, 0] > self.x0 - margin) & (xy[:, 0] < self.x1 + margin)
-            & (xy[:, 1] > self.y0 - margin) & (xy[:, 1] < self.y1 + margin)
+            (xy[:, 0] > self.x0 - margin)
+            & (xy[:, 0] < self.x1 + margin)
+            & (xy[:, 1] > self.y0 - margin)
+            & (xy[:, 1] < self.y1 + margin)
         )
 
     def overlaps(self, other: "Footprint", margin: float = 0.0) -> bool:
-        return not (self.x1 + margin <= other.x0 or other.x1 + margin <= self.x0
-                    or self.y1 + margin <= other.y0 or other.y1 + margin <= self.y0)
+        return not (
+            self.x1 + margin <= other.x0
+            or other.x1 + margin <= self.x0
+            or self.y1 + margin <= other.y0
+            or other.y1 + margin <= self.y0
+        )
 
 
 @dataclass
@@ -120,7 +127,8 @@ def _footprint(x: float, y: float, sx: float, sy: float, yaw: float, h: float) -
     return Footprint(x - hx, y - hy, x + hx, y + hy, h)
 
 
-# --------------------------------------------------------------------------- furniture (local frame: centred, bottom z=0, front = -y)
+# --------------------------------------------------------------------------- furniture
+# (local frame: centred, bottom z=0, front = -y)
 def _table(sc: _Scene, sx, sy, h) -> tuple[MeshBuilder, list]:
     top_m, leg_m = sc.material("wood"), sc.material(str(sc.rng.choice(["wood", "paint"])))
     b = MeshBuilder()
@@ -166,7 +174,11 @@ def _chair(sc: _Scene, sx, sy, h) -> tuple[MeshBuilder, list]:
     b.extend(box((sx, sy, 0.04), m).transformed(np.eye(3), (0, 0, seat_h - 0.04)))
     for dx in (-1, 1):
         for dy in (-1, 1):
-            b.extend(box((0.04, 0.04, seat_h - 0.04), m).transformed(np.eye(3), (dx * (sx / 2 - 0.03), dy * (sy / 2 - 0.03), 0)))
+            b.extend(
+                box((0.04, 0.04, seat_h - 0.04), m).transformed(
+                    np.eye(3), (dx * (sx / 2 - 0.03), dy * (sy / 2 - 0.03), 0)
+                )
+            )
     b.extend(box((sx, 0.04, h - seat_h), m).transformed(np.eye(3), (0, sy / 2 - 0.02, seat_h)))
     return b, []
 
@@ -212,8 +224,11 @@ def _small_object(sc: _Scene, surface) -> None:
     kind = str(rng.choice(["box", "box", "can", "mug", "ball", "book"]))
     m = sc.object_material()
     if kind in ("box", "book"):
-        s = (rng.uniform(0.08, 0.35), rng.uniform(0.06, 0.3), rng.uniform(0.05, 0.3)) if kind == "box" else (
-            rng.uniform(0.03, 0.06), rng.uniform(0.15, 0.25), rng.uniform(0.18, 0.3))
+        s = (
+            (rng.uniform(0.08, 0.35), rng.uniform(0.06, 0.3), rng.uniform(0.05, 0.3))
+            if kind == "box"
+            else (rng.uniform(0.03, 0.06), rng.uniform(0.15, 0.25), rng.uniform(0.18, 0.3))
+        )
         s = (s[0], s[1], min(s[2], clearance - 0.01))
         part, r = box(s, m, sc.uv0()), max(s[0], s[1]) / 2
     elif kind in ("can", "mug"):
@@ -247,7 +262,9 @@ def generate_layout(rng: np.random.Generator, photos: PhotoBank | None = None) -
     sc = _Scene(rng, photos)
     W, D, H = rng.uniform(3.5, 7.0), rng.uniform(3.5, 7.0), rng.uniform(2.4, 3.0)
 
-    floor_m = sc.material(str(rng.choice(["wood", "tiles", "photo-tile", "checker"])), tile=float(rng.uniform(0.5, 2.0)))
+    floor_m = sc.material(
+        str(rng.choice(["wood", "tiles", "photo-tile", "checker"])), tile=float(rng.uniform(0.5, 2.0))
+    )
     ceil_m = sc.material("paint", tile=3.0)
     wall_kinds = ["paint", "stripes", "tiles", "photo-tile", "photo-tile", "wood", "fabric"]
     wall_m = [sc.material(str(rng.choice(wall_kinds)), tile=float(rng.uniform(0.6, 2.5))) for _ in range(2)]
@@ -359,7 +376,9 @@ def generate_layout(rng: np.random.Generator, photos: PhotoBank | None = None) -
                     px, py = cx + d[0] * off, cy + d[1] * off
                     ang = float(np.arctan2(-d[0], d[1]))
                     cfp = _footprint(px, py, 0.45, 0.45, ang, 0.9)
-                    if any(cfp.overlaps(f, 0.02) for f in sc.footprints) or not (0.3 < px < W - 0.3 and 0.3 < py < D - 0.3):
+                    if any(cfp.overlaps(f, 0.02) for f in sc.footprints) or not (
+                        0.3 < px < W - 0.3 and 0.3 < py < D - 0.3
+                    ):
                         continue
                     part, _ = _chair(sc, 0.45, 0.45, rng.uniform(0.85, 1.0))
                     sc.place(part, px, py, 0.0, ang)
@@ -388,7 +407,10 @@ def generate_layout(rng: np.random.Generator, photos: PhotoBank | None = None) -
     if rng.random() < 0.6:
         rw, rd = rng.uniform(1.0, 2.5), rng.uniform(0.8, 2.0)
         rx, ry = rng.uniform(0.3, max(0.31, W - rw - 0.3)), rng.uniform(0.3, max(0.31, D - rd - 0.3))
-        m = sc.material(str(rng.choice(["stripes", "fabric", "checker", "photo-tile"])), tile=(rw, rd) if rng.random() < 0.5 else None)
+        m = sc.material(
+            str(rng.choice(["stripes", "fabric", "checker", "photo-tile"])),
+            tile=(rw, rd) if rng.random() < 0.5 else None,
+        )
         sc.mesh.add_quad((rx, ry, 0.004), X, Y, rw, rd, m)
         sc.items.append("rug")
 

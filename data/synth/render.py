@@ -6,6 +6,7 @@ triangle's corner uvs with the barycentrics (hit = (1-a-b) v0 + a v1 + b v2),
 the mip-mapped atlas gives the albedo, and optional shadow rays (``test_occlusions``)
 decide which lights each point sees.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -149,16 +150,26 @@ class Renderer:
         r[:, :3] = origin
         for i, light in enumerate(lights):
             r[:, 3:] = light.position.astype(np.float32) - origin
-            occ = self.scene.test_occlusions(o3d.core.Tensor.from_numpy(r), tnear=1e-4, tfar=1.0 - 1e-4, nthreads=self.nthreads)
+            occ = self.scene.test_occlusions(
+                o3d.core.Tensor.from_numpy(r), tnear=1e-4, tfar=1.0 - 1e-4, nthreads=self.nthreads
+            )
             v = (~occ.numpy()).astype(np.float32).reshape(h, w)
             if s > 1:
                 v = cv2.resize(v, (w * s, h * s), interpolation=cv2.INTER_LINEAR)[:H, :W]
             vis[i] = v.reshape(-1)
         return vis
 
-    def render(self, T_world_from_cam: np.ndarray, K: np.ndarray, height: int, width: int, rng: np.random.Generator,
-               depth_cfg: DepthSensorConfig = DepthSensorConfig(), colour_cfg: ColourSensorConfig = ColourSensorConfig(),
-               color: bool = True) -> Frame:
+    def render(
+        self,
+        T_world_from_cam: np.ndarray,
+        K: np.ndarray,
+        height: int,
+        width: int,
+        rng: np.random.Generator,
+        depth_cfg: DepthSensorConfig = DepthSensorConfig(),
+        colour_cfg: ColourSensorConfig = ColourSensorConfig(),
+        color: bool = True,
+    ) -> Frame:
         """Render a frame: sensor depth (mm) and, if ``color``, the colour image.
 
         The random draws happen in a fixed order (depth first, then colour) so a frame
@@ -168,7 +179,10 @@ class Renderer:
         depth = simulate_depth(hits.z, hits.cos_incidence, rng, depth_cfg)
         rgb = None
         if color:
-            exposure = self.layout.lighting.exposure * float(np.exp(rng.normal(0.0, colour_cfg.exposure_jitter))) \
-                if colour_cfg.exposure_jitter > 0 else self.layout.lighting.exposure
+            exposure = (
+                self.layout.lighting.exposure * float(np.exp(rng.normal(0.0, colour_cfg.exposure_jitter)))
+                if colour_cfg.exposure_jitter > 0
+                else self.layout.lighting.exposure
+            )
             rgb = simulate_colour(self.shade_hits(hits, T_world_from_cam, K, exposure), rng, colour_cfg)
         return Frame(color=rgb, depth_mm=depth, hits=hits)

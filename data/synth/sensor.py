@@ -10,6 +10,7 @@ Depth (after Nguyen et al., 3DIMPVT 2012, and Kinect v1 disparity quantisation):
 Colour: Gaussian read noise, optional small Gaussian blur (hand shake / focus),
 per-frame auto-exposure jitter.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -54,7 +55,9 @@ class ColourSensorConfig:
         return cls(noise_sigma=0.0, blur_probability=0.0, exposure_jitter=0.0)
 
 
-def simulate_depth(z: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator, cfg: DepthSensorConfig) -> np.ndarray:
+def simulate_depth(
+    z: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator, cfg: DepthSensorConfig
+) -> np.ndarray:
     """Sensor depth from the exact z-depth.
 
     Args:

@@ -7,6 +7,7 @@ Radiance of a surface point with linear albedo ``a`` and unit normal ``n``
 
 then ``exposure`` scales it and a gamma-2.2 tone curve with clipping maps it to sRGB.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -28,8 +29,9 @@ class Lighting:
     exposure: float  # per-scene exposure gain (per-frame auto-exposure jitters around it)
 
 
-def shade(albedo: np.ndarray, points: np.ndarray, normals: np.ndarray, lighting: Lighting,
-          visible: np.ndarray | None = None) -> np.ndarray:
+def shade(
+    albedo: np.ndarray, points: np.ndarray, normals: np.ndarray, lighting: Lighting, visible: np.ndarray | None = None
+) -> np.ndarray:
     """Irradiance-weighted albedo (linear).
 
     Args:

@@ -8,6 +8,7 @@ posters are mapped once.
 
 All textures are stored as linear-light albedo in [0, 1], (S, S, 3) float32.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,8 +23,21 @@ TEXTURE_SIZE = 256
 
 #: scikit-image sample photos that ship with the wheel (no download). Colour ones
 #: are used as posters/pictures; grey ones are tinted.
-PHOTO_POSTERS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "immunohistochemistry",
-                 "colorwheel", "camera", "moon", "coins", "clock", "page", "text")
+PHOTO_POSTERS = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "colorwheel",
+    "camera",
+    "moon",
+    "coins",
+    "clock",
+    "page",
+    "text",
+)
 PHOTO_TILES = ("brick", "grass", "gravel")
 
 
@@ -47,8 +61,14 @@ def _srgb_to_linear(img: np.ndarray) -> np.ndarray:
     return (np.clip(img, 0.0, 1.0) ** 2.2).astype(np.float32)
 
 
-def periodic_noise(rng: np.random.Generator, size: int = TEXTURE_SIZE, beta: float = 2.0, lowest: int = 1,
-                   highest: int | None = None, aspect: float = 1.0) -> np.ndarray:
+def periodic_noise(
+    rng: np.random.Generator,
+    size: int = TEXTURE_SIZE,
+    beta: float = 2.0,
+    lowest: int = 1,
+    highest: int | None = None,
+    aspect: float = 1.0,
+) -> np.ndarray:
     """Seamless (periodic) fractal noise, zero mean, unit std; (size, size) float32.
 
     ``beta`` is the spectral slope (2 = smooth, 1 = rough); frequencies below
@@ -76,12 +96,18 @@ def _palette(rng: np.random.Generator, kind: str) -> np.ndarray:
         hue = rng.uniform(0, 1)
         sat = rng.uniform(0.05, 0.45)
         val = rng.uniform(0.55, 0.95)
-        base = np.array(cv2.cvtColor(np.array([[[hue * 179, sat * 255, val * 255]]], np.uint8), cv2.COLOR_HSV2RGB)[0, 0]) / 255.0
+        base = (
+            np.array(cv2.cvtColor(np.array([[[hue * 179, sat * 255, val * 255]]], np.uint8), cv2.COLOR_HSV2RGB)[0, 0])
+            / 255.0
+        )
     else:  # "any": saturated object colours
         hue = rng.uniform(0, 1)
         sat = rng.uniform(0.3, 0.95)
         val = rng.uniform(0.3, 0.95)
-        base = np.array(cv2.cvtColor(np.array([[[hue * 179, sat * 255, val * 255]]], np.uint8), cv2.COLOR_HSV2RGB)[0, 0]) / 255.0
+        base = (
+            np.array(cv2.cvtColor(np.array([[[hue * 179, sat * 255, val * 255]]], np.uint8), cv2.COLOR_HSV2RGB)[0, 0])
+            / 255.0
+        )
     return np.clip(base, 0.02, 1.0)
 
 
@@ -130,7 +156,12 @@ def fabric(rng: np.random.Generator) -> np.ndarray:
     weave = np.sin(2 * np.pi * k * X) * np.sin(2 * np.pi * k * Y)
     c0 = _palette(rng, "any") * rng.uniform(0.5, 1.0)
     blotch = periodic_noise(rng, beta=2.5, lowest=1, highest=8)
-    img = c0 * (1 + 0.12 * weave[..., None] + 0.1 * blotch[..., None] + 0.06 * periodic_noise(rng, beta=0.5, lowest=16)[..., None])
+    img = c0 * (
+        1
+        + 0.12 * weave[..., None]
+        + 0.1 * blotch[..., None]
+        + 0.06 * periodic_noise(rng, beta=0.5, lowest=16)[..., None]
+    )
     return _srgb_to_linear(img)
 
 

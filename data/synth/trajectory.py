@@ -10,6 +10,7 @@ low-frequency jitter to position, view direction and roll.
 Poses are ``T_world_from_cam`` (4x4, camera-to-world), OpenCV camera axes
 (x right, y down, z forward), world z up.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,7 +31,9 @@ class TrajectoryConfig:
     wall_margin: float = 0.35  # eye keeps this far from the walls (m)
     furniture_margin: float = 0.25  # ... and from furniture footprints (m)
     min_target_distance: float = 0.7  # the interpolated look-at point stays at least this far (m)
-    neighbour_radius: float = 2.5  # m, the next key target is, with probability stay_near, this close to the current one
+    neighbour_radius: float = (
+        2.5  # m, the next key target is, with probability stay_near, this close to the current one
+    )
     stay_near: float = 0.65
     min_clearance: float = 0.3  # m, the eye keeps at least this distance from every surface
     min_view_depth: float = 0.6  # m, at key frames the median depth of a coarse ray grid is at least this
@@ -63,7 +66,10 @@ def _catmull_rom(p: np.ndarray, samples_per_segment: int) -> np.ndarray:
     out = []
     for i in range(1, len(q) - 2):
         p0, p1, p2, p3 = q[i - 1], q[i], q[i + 1], q[i + 2]
-        out.append(0.5 * ((2 * p1) + (-p0 + p2) * t + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2 + (-p0 + 3 * p1 - 3 * p2 + p3) * t**3))
+        out.append(
+            0.5
+            * ((2 * p1) + (-p0 + p2) * t + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2 + (-p0 + 3 * p1 - 3 * p2 + p3) * t**3)
+        )
     out.append(q[-2:-1])
     return np.concatenate(out)
 
@@ -117,8 +123,14 @@ class _Geometry:
         return bool(centre > 0.8 * r - 0.1 and np.median(np.where(np.isfinite(z), z, 10.0)) > cfg.min_view_depth)
 
 
-def _key_frames(layout: SceneLayout, scene: "_Geometry", n_keys: int, periods: np.ndarray, rng: np.random.Generator,
-                cfg: TrajectoryConfig) -> tuple[np.ndarray, np.ndarray] | None:
+def _key_frames(
+    layout: SceneLayout,
+    scene: "_Geometry",
+    n_keys: int,
+    periods: np.ndarray,
+    rng: np.random.Generator,
+    cfg: TrajectoryConfig,
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Key eyes (n_keys, 3) and key targets (n_keys, 3), or None if no valid chain was found."""
     targets = layout.targets
     eyes, looks = [], []
@@ -134,7 +146,11 @@ def _key_frames(layout: SceneLayout, scene: "_Geometry", n_keys: int, periods: n
             else:
                 tj = ti
             tgt = targets[tj] + rng.normal(0, 0.08, 3)
-            az = azimuth + np.radians(rng.uniform(-cfg.max_turn_deg, cfg.max_turn_deg)) if k > 0 else rng.uniform(0, 2 * np.pi)
+            az = (
+                azimuth + np.radians(rng.uniform(-cfg.max_turn_deg, cfg.max_turn_deg))
+                if k > 0
+                else rng.uniform(0, 2 * np.pi)
+            )
             r = rng.uniform(*cfg.view_distance)
             h = rng.uniform(*cfg.height)
             # the eye is r metres from the target (3-D), looking back along azimuth az
@@ -153,8 +169,13 @@ def _key_frames(layout: SceneLayout, scene: "_Geometry", n_keys: int, periods: n
     return np.array(eyes), np.array(looks)
 
 
-def handheld_trajectory(layout: SceneLayout, n_frames: int, rng: np.random.Generator,
-                        cfg: TrajectoryConfig = TrajectoryConfig(), tries: int = 40) -> np.ndarray:
+def handheld_trajectory(
+    layout: SceneLayout,
+    n_frames: int,
+    rng: np.random.Generator,
+    cfg: TrajectoryConfig = TrajectoryConfig(),
+    tries: int = 40,
+) -> np.ndarray:
     """(n_frames, 4, 4) T_world_from_cam along a smooth hand-held path in ``layout``.
 
     Key frames every ``target_period`` seconds place the eye ``view_distance`` metres

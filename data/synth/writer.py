@@ -14,6 +14,7 @@ interrupted run never leaves a half-written scene. Output is deterministic for a
 given seed (and library versions): layouts, trajectories and every frame's noise
 come from generators seeded by (scene seed, purpose, sequence, frame).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -80,7 +81,9 @@ def build_scene(scene_seed: int, photo_textures: bool = True) -> SceneLayout:
 
 def sequence_poses(layout: SceneLayout, scene_seed: int, sequence: int, cfg: SynthConfig) -> np.ndarray:
     """(F, 4, 4) T_world_from_cam of a scene's sequence (0-based)."""
-    return handheld_trajectory(layout, cfg.frames_per_sequence, np.random.default_rng([scene_seed, 1, sequence]), cfg.trajectory)
+    return handheld_trajectory(
+        layout, cfg.frames_per_sequence, np.random.default_rng([scene_seed, 1, sequence]), cfg.trajectory
+    )
 
 
 def frame_rng(scene_seed: int, sequence: int, frame: int) -> np.random.Generator:
@@ -120,7 +123,9 @@ def render_scene(out: Path, name: str, scene_seed: int, cfg: SynthConfig, bar=No
         poses = sequence_poses(layout, scene_seed, s, cfg)
         for i, T in enumerate(poses):
             color = i % cfg.color_every == cfg.color_offset
-            fr = renderer.render(T, K, cfg.height, cfg.width, frame_rng(scene_seed, s, i), cfg.depth, cfg.colour, color=color)
+            fr = renderer.render(
+                T, K, cfg.height, cfg.width, frame_rng(scene_seed, s, i), cfg.depth, cfg.colour, color=color
+            )
             stem = seq_dir / f"frame-{i:06d}"
             if color:
                 _write_png(stem.with_name(stem.name + ".color.png"), fr.color[..., ::-1])
@@ -131,12 +136,26 @@ def render_scene(out: Path, name: str, scene_seed: int, cfg: SynthConfig, bar=No
     if final.exists():
         shutil.rmtree(final)
     tmp.rename(final)
-    return {"name": name, "seed": scene_seed, "room_m": [round(v, 4) for v in layout.room],
-            "triangles": layout.mesh.num_triangles, "materials": len(layout.materials), "items": len(layout.description)}
+    return {
+        "name": name,
+        "seed": scene_seed,
+        "room_m": [round(v, 4) for v in layout.room],
+        "triangles": layout.mesh.num_triangles,
+        "materials": len(layout.materials),
+        "items": len(layout.description),
+    }
 
 
-def synthesize(out: str | Path, num_scenes: int, seed: int, cfg: SynthConfig = SynthConfig(), names: list[str] | None = None,
-               seeds: list[int] | None = None, progress: bool = True, overwrite: bool = False) -> dict:
+def synthesize(
+    out: str | Path,
+    num_scenes: int,
+    seed: int,
+    cfg: SynthConfig = SynthConfig(),
+    names: list[str] | None = None,
+    seeds: list[int] | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> dict:
     """Render ``num_scenes`` scenes into ``out`` in the 7-Scenes raw layout.
 
     Args:
@@ -168,8 +187,13 @@ def synthesize(out: str | Path, num_scenes: int, seed: int, cfg: SynthConfig = S
     import open3d
 
     info = {
-        "generator": "m23d.data.synth", "generator_version": GENERATOR_VERSION, "seed": seed,
-        "numpy": np.__version__, "open3d": open3d.__version__, "config": to_jsonable(dataclasses.asdict(cfg)), "scenes": [],
+        "generator": "m23d.data.synth",
+        "generator_version": GENERATOR_VERSION,
+        "seed": seed,
+        "numpy": np.__version__,
+        "open3d": open3d.__version__,
+        "config": to_jsonable(dataclasses.asdict(cfg)),
+        "scenes": [],
     }
     total = num_scenes * cfg.sequences * cfg.frames_per_sequence
     with progress_bar(total=total, desc="render", unit="frame", enabled=progress) as bar:

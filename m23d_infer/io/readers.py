@@ -8,6 +8,7 @@ Conventions: images come back RGB(A) (OpenCV's BGR is converted), 16-bit kept;
 depth in metres (float32, 0 = missing); clouds (N, 3) float64 metres; K (3, 3)
 float64 pixels; poses (4, 4) float64.
 """
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,18 @@ import numpy as np
 from m23d_infer.errors import InputFileError
 
 __all__ = [
-    "read_image", "read_depth", "read_cloud", "read_intrinsics", "read_camera", "read_pose", "write_cloud_ply",
-    "IMAGE_EXTENSIONS", "DEPTH_EXTENSIONS", "CLOUD_EXTENSIONS", "INTRINSICS_EXTENSIONS", "POSE_EXTENSIONS",
+    "read_image",
+    "read_depth",
+    "read_cloud",
+    "read_intrinsics",
+    "read_camera",
+    "read_pose",
+    "write_cloud_ply",
+    "IMAGE_EXTENSIONS",
+    "DEPTH_EXTENSIONS",
+    "CLOUD_EXTENSIONS",
+    "INTRINSICS_EXTENSIONS",
+    "POSE_EXTENSIONS",
 ]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -124,7 +135,9 @@ def read_depth(path, scale: float = 1000.0) -> np.ndarray:
     if raw.ndim != 2:
         raise InputFileError(f"{p}: a depth map must have one channel, got shape {raw.shape}")
     if raw.dtype == np.uint8:
-        raise InputFileError(f"{p}: an 8-bit depth map cannot hold depth; save it as 16-bit (e.g. millimetres) or float")
+        raise InputFileError(
+            f"{p}: an 8-bit depth map cannot hold depth; save it as 16-bit (e.g. millimetres) or float"
+        )
     if np.issubdtype(raw.dtype, np.integer):
         d = raw.astype(np.float32) / np.float32(scale)
         if raw.dtype == np.uint16:
@@ -200,8 +213,24 @@ def read_cloud(path) -> np.ndarray:
     return np.ascontiguousarray(pts[:, :3], dtype=np.float64)
 
 
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_PLY_SIZES = {
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
 
 
 def _check_cloud_header(p: Path) -> None:
@@ -268,7 +297,7 @@ def _check_pcd(p: Path, data: bytes) -> None:
     if pos < 0:
         raise InputFileError(f"{p}: PCD header is incomplete or not a PCD file (no DATA line)")
     eol = data.find(b"\n", pos + 1)
-    kind = data[pos + 6: eol if eol >= 0 else len(data)].strip()
+    kind = data[pos + 6 : eol if eol >= 0 else len(data)].strip()
     n = None
     for line in data[:pos].decode("ascii", "replace").splitlines():
         w = line.split()
@@ -280,7 +309,7 @@ def _check_pcd(p: Path, data: bytes) -> None:
     if n == 0:
         raise InputFileError(f"{p}: PCD file has 0 points")
     if kind == b"ascii" and n is not None and eol >= 0:
-        rows = sum(1 for ln in data[eol + 1:].splitlines() if ln.strip())
+        rows = sum(1 for ln in data[eol + 1 :].splitlines() if ln.strip())
         if rows < n:
             raise InputFileError(f"{p}: PCD file is truncated ({rows} data lines, header announces {n})")
 

@@ -1,4 +1,4 @@
-"""Coarse (patch) and fine (pixel-point) matching on the matcher's outputs (DESIGN.md §3).
+"""Coarse (patch) and fine (pixel-point) matching on the matcher's outputs (docs/DESIGN.md §2, "Postprocess").
 
 Coarse: distance ``sqrt(2 - 2 cos)`` between the valid image and point nodes,
 mutual top-k (``coarse_topk``), keep pairs with distance <= ``coarse_max_distance``;
@@ -14,6 +14,7 @@ have different patch sizes), in chunks of pairs to bound memory.
 Descriptors are expected L2-normalised (the graph's outputs are). Ties in
 similarity are broken arbitrarily.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -28,6 +29,16 @@ __all__ = ["CoarseMatches", "FineMatches", "coarse_match", "fine_match", "mutual
 
 #: Fine matching processes at most about this many similarity entries at once (memory bound).
 _FINE_CHUNK_ELEMENTS = 1 << 23
+#: OpenBLAS runs a matrix product of at most this many multiply-adds (M x N x K) on one thread
+#: (``GEMM_MULTITHREAD_THRESHOLD`` 4 x 65536) and threads larger ones; its threads spin-wait for work, which at the
+#: postprocess's sizes costs far more than it gains: on a loaded two-core machine the fine stage's threaded products
+#: took 16x the CPU time and 9x the wall time of the same products one thread each (the real TUM frame,
+#: bench/profile_fine.py). The postprocess keeps its products under this bound.
+SINGLE_THREAD_GEMM_MNK = 1 << 18
+#: Each product of the fine similarities is cut into row blocks of at most this many multiply-adds (0: one product
+#: per pair, the reference). The single-thread kernel rounds differently from the threaded one (by ~1 ulp, as any
+#: change of OPENBLAS_NUM_THREADS does), and now the same on any machine whatever its thread count.
+_FINE_GEMM_MAX_MNK = SINGLE_THREAD_GEMM_MNK
 
 
 @dataclass
@@ -107,6 +118,21 @@ def _mutual_topk_entries(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.nda
     return np.nonzero(mutual_topk_mask(scores, k))
 
 
+def _batched_similarity(a: np.ndarray, b: np.ndarray, max_mnk: int | None = None) -> np.ndarray:
+    """(c, R, C) = a (c, R, D) @ b (c, C, D)^T in float32, in row blocks of at most ``max_mnk`` multiply-adds per
+    product (``_FINE_GEMM_MAX_MNK``; 0: one product per pair, the reference)."""
+    max_mnk = _FINE_GEMM_MAX_MNK if max_mnk is None else max_mnk
+    bt = b.transpose(0, 2, 1)
+    c, rows, d = a.shape
+    step = max(1, max_mnk // max(1, d * b.shape[1])) if max_mnk else rows
+    if step >= rows:
+        return np.matmul(a, bt)
+    out = np.empty((c, rows, b.shape[1]), np.result_type(a, b))
+    for r0 in range(0, rows, step):
+        np.matmul(a[:, r0 : r0 + step], bt, out=out[:, r0 : r0 + step])
+    return out
+
+
 def _check2(name, a, d=None):
     a = np.asarray(a)
     if a.ndim != 2 or (d is not None and a.shape[1] != d):
@@ -180,8 +206,10 @@ def fine_match(
     if f.ndim == 4 and f.shape[0] == 1:
         f = f[0]
     if f.ndim != 3 or f.shape[1:] != image_patches.fine_shape:
-        raise InputShapeError(f"img_fine must be (Df, {image_patches.fine_shape[0]}, "
-                              f"{image_patches.fine_shape[1]}), got {np.shape(img_fine)}")
+        raise InputShapeError(
+            f"img_fine must be (Df, {image_patches.fine_shape[0]}, "
+            f"{image_patches.fine_shape[1]}), got {np.shape(img_fine)}"
+        )
     df = f.shape[0]
     p = _check2("pcd_fine", pcd_fine, df)
     n0 = len(p)
@@ -200,8 +228,8 @@ def fine_match(
         pts = point_patches.node_indices[coarse.pcd_nodes[sel]]  # (C, P)
         chunk = max(1, _FINE_CHUNK_ELEMENTS // max(1, pix.shape[1] * (pts.shape[1] + df)))
         for start in range(0, len(sel), chunk):  # chunks of pairs bound memory; not a loop per patch
-            px, pt = pix[start:start + chunk], pts[start:start + chunk]
-            sim = np.matmul(img_flat[px], pcd_pad[pt].transpose(0, 2, 1))  # (c, P_l, P) cosines
+            px, pt = pix[start : start + chunk], pts[start : start + chunk]
+            sim = _batched_similarity(img_flat[px], pcd_pad[pt])  # (c, P_l, P) cosines
             sim += 1.0
             sim *= 0.5
             sim += np.where(pt < n0, np.float32(0), np.float32(-np.inf))[:, None, :]  # mask padding

@@ -21,6 +21,7 @@ against the reflected cloud and fails with a reason when that fits much better.
 Frames: ``R``, ``t`` map cloud points into the camera frame (x_cam = R p + t).
 Pixels: OpenCV convention, (u, v) integer = pixel centre, in the frame of K.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -134,7 +135,10 @@ def _ransac(method, obj, img, K, dist, cfg: MatchingConfig, seed: int):
         ok, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, dist, params=p)
     else:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            obj, img, K, dist,
+            obj,
+            img,
+            K,
+            dist,
             iterationsCount=int(cfg.pnp_iterations),
             reprojectionError=float(cfg.pnp_reprojection_px),
             confidence=float(cfg.pnp_confidence),
@@ -204,7 +208,10 @@ def solve_pnp(
             mirrored = _solve(method, -obj, img, Kd, dd, quick, seed, need)
             if mirrored.num_inliers >= need and mirrored.num_inliers > MIRROR_FACTOR * max(res.num_inliers, 1):
                 return PnPResult(
-                    res.R, res.t, res.inliers, False,
+                    res.R,
+                    res.t,
+                    res.inliers,
+                    False,
                     f"the correspondences fit a mirrored cloud ({mirrored.num_inliers} vs {res.num_inliers} inliers): "
                     "the matched points lie behind the camera, or the cloud's frame is left-handed (a flipped axis)",
                     method,
@@ -230,8 +237,9 @@ def _solve(method, obj, img, Kd, dd, cfg: MatchingConfig, seed: int, need: int) 
         inl = (err < thr) & (z > 0)
         if inl.sum() < need:
             break
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], Kd, dd, cv2.Rodrigues(R)[0],
-                                          t.reshape(3, 1).copy(), _LM_CRITERIA)
+        rvec, tvec = cv2.solvePnPRefineLM(
+            obj[inl], img[inl], Kd, dd, cv2.Rodrigues(R)[0], t.reshape(3, 1).copy(), _LM_CRITERIA
+        )
         R, _ = cv2.Rodrigues(rvec)
         t = tvec.reshape(3)
     if not (np.isfinite(R).all() and np.isfinite(t).all()):

@@ -1,6 +1,6 @@
 """Image preparation: any grey/RGB/RGBA image -> the matcher's (1, 1, H, W) input, with K scaled to match.
 
-The model input is grey in [0, 1] minus the image's own mean (DESIGN.md §3).
+The model input is grey in [0, 1] minus the image's own mean (docs/DESIGN.md §2, "Preprocess").
 Resizing maps pixel centres the way ``cv2.resize`` does: with sx = W'/W,
 sy = H'/H, source pixel u maps to (u + 0.5) * sx - 0.5, so
 
@@ -9,6 +9,7 @@ sy = H'/H, source pixel u maps to (u + 0.5) * sx - 0.5, so
 and a 3-D point projects to the same place in the image content before and
 after resizing.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -20,8 +21,14 @@ from m23d_infer.errors import ImageAspectError, InputShapeError
 from m23d_infer.preprocess.validate import validate_intrinsics
 
 __all__ = [
-    "PreparedImage", "prepare_image", "to_float_image", "scale_intrinsics", "resize_depth", "validate_intrinsics",
-    "ASPECT_TOLERANCE", "MAX_UPSCALE",
+    "PreparedImage",
+    "prepare_image",
+    "to_float_image",
+    "scale_intrinsics",
+    "resize_depth",
+    "validate_intrinsics",
+    "ASPECT_TOLERANCE",
+    "MAX_UPSCALE",
 ]
 
 #: Largest relative difference between the image's and the model's aspect ratio (W/H).
@@ -186,7 +193,7 @@ def prepare_image(
         raise InputShapeError(f"target size must be positive, got {target_hw}")
     raw = _shrink_large_integer_image(image, th, tw)
     img = to_float_image(raw)
-    h, w = (img.shape[:2] if raw is image else np.asarray(image).shape[:2])
+    h, w = img.shape[:2] if raw is image else np.asarray(image).shape[:2]
     _check_size(h, w, th, tw, max_upscale)
     k = validate_intrinsics(K, (h, w))
     _check_aspect(h, w, th, tw, aspect_tolerance)

@@ -1,4 +1,4 @@
-"""Coarse nodes and their patches: point nodes (last pyramid stage) and image nodes (DESIGN.md §3, "Patches").
+"""Coarse nodes and their patches: point nodes (last pyramid stage) and image nodes (docs/DESIGN.md §3, "Patches").
 
 Point patches: every stage-0 point joins its nearest node (a last-stage point);
 a node keeps at most ``max_points_per_node`` of its own points, nearest first,
@@ -14,6 +14,7 @@ model's ``img_coarse``.
 Pixels follow the OpenCV convention: integer (u, v) is the centre of the pixel
 in column u, row v.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -134,7 +135,7 @@ class ImagePatches:
 
     def node_level(self) -> np.ndarray:
         """(M,) int64 level of every node."""
-        return np.concatenate([np.full(len(p), l, np.int64) for l, p in enumerate(self.pixel_index)])
+        return np.concatenate([np.full(len(p), level, np.int64) for level, p in enumerate(self.pixel_index)])
 
     def pixel_uv(self, flat_fine_idx: np.ndarray) -> np.ndarray:
         """Flat fine-map indices (K,) -> (K, 2) float64 model pixels (u, v) = (s*x, s*y)."""
@@ -158,7 +159,7 @@ class ImagePatches:
 def image_patches(height: int, width: int, cfg: PatchConfig) -> ImagePatches:
     """Image nodes of ``cfg.image_levels`` levels for a model input of height x width (px)."""
     s = int(cfg.pixel_stride)
-    cells = tuple(int(cfg.cell_px) * 2**l for l in range(cfg.image_levels))
+    cells = tuple(int(cfg.cell_px) * 2**level for level in range(cfg.image_levels))
     for c in cells:
         if height % c or width % c or height <= 0 or width <= 0:
             raise ConfigError(f"image size {height}x{width} must be positive multiples of the patch cell {c} px")
@@ -169,8 +170,8 @@ def image_patches(height: int, width: int, cfg: PatchConfig) -> ImagePatches:
     for c in cells:
         gh, gw, q = height // c, width // c, c // s
         # fine coordinates of node (r, k), pixel (j, i): y = r*q + j, x = k*q + i
-        y = (np.arange(gh)[:, None, None, None] * q + np.arange(q)[None, None, :, None])
-        x = (np.arange(gw)[None, :, None, None] * q + np.arange(q)[None, None, None, :])
+        y = np.arange(gh)[:, None, None, None] * q + np.arange(q)[None, None, :, None]
+        x = np.arange(gw)[None, :, None, None] * q + np.arange(q)[None, None, None, :]
         flat = (y * ws + x).reshape(gh * gw, q * q).astype(np.int64)
         pixel_index.append(flat)
         grids.append((gh, gw))

@@ -1,6 +1,6 @@
 """Grid-subsampling pyramid and radius neighbours for the KPConv point backbone.
 
-Everything here runs outside the network (DESIGN.md §3, "Neighbour pyramid"):
+Everything here runs outside the network (docs/DESIGN.md §3, "Neighbour pyramid"):
 
 * stage 0 = the input points, already voxelised at ``cfg.voxel_size``;
 * stage i (i >= 1) = voxel-centroid grid subsampling of stage i-1 at ``cfg.voxel_sizes()[i]``;
@@ -21,6 +21,7 @@ lists and is kept as the ``"scipy"`` backend (used for counts and as a fallback)
 
 Units: metres. Frames: the cloud's own frame (nothing here moves points).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -244,7 +245,7 @@ def build_point_pyramid(
     neighbor_limits: Sequence[int],
     backend: str | None = None,
 ) -> PointPyramid:
-    """Build the S-stage grid pyramid and its neighbour lists (DESIGN.md §3).
+    """Build the S-stage grid pyramid and its neighbour lists (docs/DESIGN.md §3).
 
     Args:
         points0: (N0, 3) stage-0 points (m), already voxelised at ``cfg.voxel_size``
@@ -278,7 +279,7 @@ def calibrate_neighbor_limits(
     percentile: float = 80,
     cap: int | None = None,
 ) -> tuple[int, ...]:
-    """Neighbour limits per stage from training clouds (DESIGN.md §3).
+    """Neighbour limits per stage from training clouds (docs/DESIGN.md §3).
 
     For each stage i, counts the stage-i neighbours within r_i of every stage-i
     point over all clouds (self included), takes the ``percentile``-th

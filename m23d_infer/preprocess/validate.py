@@ -3,6 +3,7 @@
 The tolerances below are input-checking policy, not model constants: they are
 not stored with a model and every check takes them as keyword arguments.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -13,8 +14,16 @@ from m23d_infer.config import MatchingConfig
 from m23d_infer.errors import InputShapeError, IntrinsicsError
 
 __all__ = [
-    "validate_intrinsics", "validate_cloud", "validate_distortion", "check_cloud_extent", "check_point_spacing",
-    "PRINCIPAL_POINT_MARGIN", "MAX_INVALID_POINT_FRACTION", "MAX_CLOUD_EXTENT", "MAX_COORDINATE", "DISTORTION_SIZES",
+    "validate_intrinsics",
+    "validate_cloud",
+    "validate_distortion",
+    "check_cloud_extent",
+    "check_point_spacing",
+    "PRINCIPAL_POINT_MARGIN",
+    "MAX_INVALID_POINT_FRACTION",
+    "MAX_CLOUD_EXTENT",
+    "MAX_COORDINATE",
+    "DISTORTION_SIZES",
 ]
 
 #: The principal point may lie at most this fraction of the image size outside the image.
@@ -110,11 +119,15 @@ def validate_cloud(
     if p.ndim != 2:
         raise InputShapeError(f"the point cloud must be a 2-D (N, 3) array, got shape {p.shape}")
     if p.shape[1] < 3:
-        raise InputShapeError(f"the point cloud needs 3 columns (x, y, z), got shape {p.shape}"
-                              + ("; for a (3, N) array transpose it to (N, 3)" if p.shape[0] in (3, 4) else ""))
+        raise InputShapeError(
+            f"the point cloud needs 3 columns (x, y, z), got shape {p.shape}"
+            + ("; for a (3, N) array transpose it to (N, 3)" if p.shape[0] in (3, 4) else "")
+        )
     if p.shape[0] in (3, 4) and p.shape[1] >= 10:  # x y z + normals + colours is 9 columns
-        raise InputShapeError(f"the point cloud has shape {p.shape}: {p.shape[0]} points of {p.shape[1]} columns; "
-                              "pass (N, 3) rows of x, y, z (transpose a (3, N) or (4, N) array)")
+        raise InputShapeError(
+            f"the point cloud has shape {p.shape}: {p.shape[0]} points of {p.shape[1]} columns; "
+            "pass (N, 3) rows of x, y, z (transpose a (3, N) or (4, N) array)"
+        )
     if p.shape[0] == 0:
         raise InputShapeError("the point cloud is empty")
     xyz = p[:, :3].astype(np.float64, copy=False)
@@ -131,8 +144,8 @@ def validate_cloud(
         xyz = xyz[finite]
     if len(xyz) and not (np.abs(xyz) <= MAX_COORDINATE).all():
         raise InputShapeError(
-            f"the point cloud has coordinates up to {np.abs(xyz).max():.3g}, farther than {MAX_COORDINATE:g} m from the "
-            "origin; expected metres (subtract a local origin first)"
+            f"the point cloud has coordinates up to {np.abs(xyz).max():.3g}, farther than {MAX_COORDINATE:g} m "
+            "from the origin; expected metres (subtract a local origin first)"
         )
     if len(xyz) < min_points:
         raise InputShapeError(f"the point cloud has {len(xyz)} valid points; at least {min_points} are needed")
@@ -189,9 +202,10 @@ def check_point_spacing(points0: np.ndarray, voxel_size: float, max_spacing: flo
     spacing = float(np.median(d[:, 1]))
     if spacing > max_spacing:
         raise InputShapeError(
-            f"the point cloud's median point spacing is {spacing:.4g} (units as given), {spacing / voxel_size:.0f}x the "
-            f"model's {voxel_size:g} m voxel size: the points are too far apart to match. m23d expects metres: if the "
-            "cloud is in millimetres divide it by 1000 (centimetres: by 100); otherwise pass a denser cloud"
+            f"the point cloud's median point spacing is {spacing:.4g} (units as given), "
+            f"{spacing / voxel_size:.0f}x the model's {voxel_size:g} m voxel size: the points are too far apart "
+            "to match. m23d expects metres: if the cloud is in millimetres divide it by 1000 (centimetres: by 100); "
+            "otherwise pass a denser cloud"
         )
 
 
@@ -209,8 +223,8 @@ def validate_distortion(dist) -> np.ndarray | None:
         raise InputShapeError(f"distortion coefficients must be numbers: {exc}") from None
     if d.size not in DISTORTION_SIZES:
         raise InputShapeError(
-            f"distortion takes {', '.join(map(str, DISTORTION_SIZES))} OpenCV coefficients (k1, k2, p1, p2[, k3, ...]), "
-            f"got {d.size}"
+            f"distortion takes {', '.join(map(str, DISTORTION_SIZES))} OpenCV coefficients "
+            f"(k1, k2, p1, p2[, k3, ...]), got {d.size}"
         )
     if not np.isfinite(d).all():
         raise InputShapeError("distortion coefficients contain NaN or Inf")

@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# The pretrained-encoder model: build the data, compare the image encoders at equal steps, train the chosen one.
+#   1. data: synth-v1w (120 training scenes, synth-v1's val/test), the real frames of ../shared/realdata
+#      (RedKitchen = train, TUM fr1/rpy = the real val split), and their mix (real training pairs repeated)
+#   2. the comparison (STAGE=compare): one run per encoder, CMP_STEPS steps each from the same start
+#      (lite-m23d-720's weights: the from-scratch encoder keeps its own, the pretrained ones get theirs from
+#      their wheels and a fresh decoder), then bench/compare_encoders.py on the same val pairs
+#   3. the main run (STAGE=main): resume the chosen encoder's run for MINUTES of wall clock
+#   4. the hybrid run (STAGE=hybrid): lite's own encoder plus the frozen XFeat descriptors on its coarse map
+#      (preset lite-hybrid, starting exactly as lite-m23d-720), started or resumed for MINUTES
+# Usage: bash scripts/train_pretrained.sh compare|main|hybrid [MINUTES]     (after scripts/setup.sh)
+# Environment: CMP_STEPS (600), REAL_REPEAT (8), ENCODER (xfeat; the main run's), MAIN_STEPS (80000)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+stage=${1:?usage: train_pretrained.sh compare|main [MINUTES]}
+minutes=${2:-100}
+cmp_steps=${CMP_STEPS:-600}
+real_repeat=${REAL_REPEAT:-8}
+init=checkpoints/lite-m23d-720-last.pt
+mix=datasets/mix-v1w-real
+source .venv/bin/activate
+
+[ -f datasets/synth-v1w/synth-v1w.json ] || m23d data synth-v1 datasets/synth-v1w --recipe synth-v1w --quiet
+[ -f datasets/real/metadata/train.pkl ] || m23d data real datasets/real
+[ -f "$mix/metadata/train.pkl" ] || m23d data mix "$mix" --source synth=datasets/synth-v1w \
+  --source "real=datasets/real:$real_repeat"
+
+# the training settings every run shares (the start's schedule otherwise: srlm, both MAEs, lr decay 0.98/epoch)
+common=(--data "$mix/metadata" --init-from "$init" --lr 1e-4 --epoch-pairs 300 --max-val-pairs 40
+        --set photometric=true --threads 1 --workers 1 --no-progress)
+
+if [ "$stage" = compare ]; then
+  for pair in lite:lite xfeat:lite-xfeat effnet:lite-effnet; do
+    name=${pair%%:*} config=${pair#*:}
+    run=runs/cmp-$name
+    [ -f "$run/last.pt" ] && continue
+    partial=(); [ "$config" = lite ] || partial=(--init-partial)
+    m23d train --config "$config" --out "$run" "${common[@]}" "${partial[@]}" --max-steps "$cmp_steps" > "$run.log" 2>&1
+  done
+  python bench/compare_encoders.py runs/cmp-lite/last.pt runs/cmp-xfeat/last.pt runs/cmp-effnet/last.pt \
+    --split "synth=datasets/synth-v1w/metadata/val.pkl" --split "real=datasets/real/metadata/val.pkl" \
+    --max-pairs 60 --json docs/training/encoders-$cmp_steps.json | tee docs/training/encoders-$cmp_steps.md
+elif [ "$stage" = main ]; then
+  run=runs/cmp-${ENCODER:-xfeat}
+  status=0
+  timeout -s INT -k 5m "${minutes}m" m23d train --config "lite-${ENCODER:-xfeat}" --data "$mix/metadata" \
+    --out "$run" --resume "$run" --max-steps "${MAIN_STEPS:-80000}" --threads 1 --workers 1 --no-progress \
+    >> "$run.log" 2>&1 || status=$?
+  [ "$status" = 0 ] || [ "$status" = 124 ] || { echo "error: training exited with $status" >&2; exit "$status"; }
+elif [ "$stage" = hybrid ]; then
+  run=runs/lite-hybrid
+  start=(--resume "$run")
+  if [ ! -f "$run/last.pt" ]; then
+    if [ -f checkpoints/lite-hybrid-last.pt ]; then  # the carried state (checkpoints/README.md)
+      mkdir -p "$run" && cp checkpoints/lite-hybrid-last.pt "$run/last.pt"
+    else
+      start=(--init-from "$init" --init-partial --lr 5e-5)
+    fi
+  fi
+  status=0
+  timeout -s INT -k 5m "${minutes}m" m23d train --config lite-hybrid --data "$mix/metadata" --out "$run" "${start[@]}" \
+    --epoch-pairs 300 --max-val-pairs 40 --set photometric=true --threads 1 --workers 1 --no-progress \
+    --max-steps "${MAIN_STEPS:-80000}" >> "$run.log" 2>&1 || status=$?
+  [ "$status" = 0 ] || [ "$status" = 124 ] || { echo "error: training exited with $status" >&2; exit "$status"; }
+else
+  echo "usage: train_pretrained.sh compare|main|hybrid [MINUTES]" >&2; exit 2
+fi

@@ -721,18 +721,11 @@ def evaluate_batch(
     ``seconds`` are the workers' registration times; a pair whose worker died twice is a failed pair
     with the reason ``WorkerLost: ...``).
     """
-    from m23d_infer.dataset import check_files, check_writable, metadata_root, read_metadata, subsample
-    from m23d_infer.evaluate import evaluate
+    from m23d_infer.evaluate import checked_entries, evaluate
     from m23d_infer.metrics import MetricConfig
 
     t0 = time.perf_counter()
-    if out_json is not None:
-        check_writable(out_json)
-    entries = subsample(read_metadata(metadata_path), every, limit)
-    if not entries:
-        raise DataError(f"{metadata_path} holds no pairs")
-    data_root = Path(root) if root is not None else metadata_root(metadata_path)
-    check_files(entries, data_root)
+    entries, data_root = checked_entries(metadata_path, root, every, limit, out_json)
     engine.start()
     tasks = [
         (e, str(data_root), use_depth) if protocol is None else (e, str(data_root), use_depth, protocol)

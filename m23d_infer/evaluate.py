@@ -197,6 +197,29 @@ def _json_safe(x):
     return x
 
 
+def checked_entries(
+    metadata_path: str | os.PathLike,
+    root: str | os.PathLike | None,
+    every: int,
+    limit: int | None,
+    out_json: str | os.PathLike | None,
+) -> tuple[list[dict], Path]:
+    """The split's entries to evaluate (every ``every``-th, at most ``limit``) and their data root, after checking
+    that ``out_json`` can be written and every referenced file exists (so nothing fails after the first pair).
+
+    Raises:
+        DataError: no pairs, invalid metadata or a missing file; InputFileError: ``out_json`` is not writable.
+    """
+    if out_json is not None:
+        check_writable(out_json)
+    entries = subsample(read_metadata(metadata_path), every, limit)
+    if not entries:
+        raise DataError(f"{metadata_path} holds no pairs")
+    data_root = Path(root) if root is not None else metadata_root(metadata_path)
+    check_files(entries, data_root)
+    return entries, data_root
+
+
 def evaluate(
     metadata_path: str | os.PathLike,
     registrar: RegistrarLike,
@@ -234,13 +257,7 @@ def evaluate(
     """
     t0 = time.perf_counter()
     protocol = protocol or EvalProtocol()
-    if out_json is not None:
-        check_writable(out_json)
-    entries = subsample(read_metadata(metadata_path), every, limit)
-    if not entries:
-        raise DataError(f"{metadata_path} holds no pairs")
-    root = Path(root) if root is not None else metadata_root(metadata_path)
-    check_files(entries, root)
+    entries, root = checked_entries(metadata_path, root, every, limit, out_json)
     k_cache: dict[str, np.ndarray] = {}
     results: list[PairResult] = []
     with progress_bar(total=len(entries), desc="eval", unit="pair", enabled=progress) as bar:

@@ -37,6 +37,14 @@ INIT_POSE_HELP = (
 )
 
 
+#: What `m23d register --search` does (m23d_infer.hypotheses).
+SEARCH_HELP = (
+    "The cloud's frame is unknown (a scan or map in its own frame, no prior): try guesses of the camera's "
+    "heading about --up (about each axis without it; 6x the time), the cloud's centre ahead of the camera, "
+    "and keep the best-supported pose. Costs one registration per guess."
+)
+
+
 def _package_version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -111,6 +119,16 @@ def register(
         "--prior-max-range",
         help="With --init-pose: keep the points up to this many metres from its camera (default: the model's).",
     ),
+    search: bool = typer.Option(False, "--search", help=SEARCH_HELP),
+    up: Optional[str] = typer.Option(
+        None, "--up", help="With --search: the cloud's up axis, x|y|z|-x|-y|-z (e.g. z for a gravity-aligned map)."
+    ),
+    headings: Optional[int] = typer.Option(
+        None, "--headings", help="With --search: headings tried per up axis (default: the model's)."
+    ),
+    time_budget: Optional[float] = typer.Option(
+        None, "--time-budget", help="With --search: stop trying guesses after this many seconds."
+    ),
 ) -> None:
     """Estimate the camera pose T_cam_from_cloud of IMAGE in the frame of CLOUD; prints JSON."""
     import warnings
@@ -137,13 +155,22 @@ def register(
     if prior_settings and init_pose is None:
         flag = "--" + next(iter(prior_settings)).replace("_", "-")
         raise fail(f"{flag} crops the cloud around a pose prior: add --init-pose")
+    search_options = {"--up": up, "--headings": headings, "--time-budget": time_budget}
+    if not search and any(v is not None for v in search_options.values()):
+        flag = next(k for k, v in search_options.items() if v is not None)
+        raise fail(f"{flag} steers the search of the cloud's frame: add --search")
+    if search and init_pose is not None:
+        raise fail("--search and --init-pose do not go together: a prior already says where the camera is")
     T_init = read_pose(init_pose) if init_pose is not None else None
     registrar = Registrar(model=model, num_threads=threads, seed=seed)
     if prior_settings:
         registrar.config = registrar.config.with_matching(**prior_settings)
+    if headings is not None:
+        registrar.config = registrar.config.with_matching(search_headings=headings)
+    found = {"search": True, "up": up, "time_budget_s": time_budget} if search else {"T_init": T_init}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
-        result = registrar.register(img, pts, K, depth=dep, dist=dist, T_init=T_init)
+        result = registrar.register(img, pts, K, depth=dep, dist=dist, **found)
     for w in caught:  # one line each on stderr (e.g. dropped NaN points), not Python's two-line format
         typer.echo(f"warning: {w.message}", err=True)
     text = json.dumps(result.to_dict(), indent=2)

@@ -27,7 +27,10 @@ def bench(
         False, "--compare-reference", help="Real mode: also time the reference postprocess."
     ),
     configs: List[Preset] = typer.Option(
-        [Preset("small"), Preset("paper")], "--config", help="Presets (random weights); repeatable."
+        [Preset("small"), Preset("paper")],
+        "--config",
+        metavar="PRESET",
+        help=f"Presets (random weights), of {', '.join(p.value for p in Preset)}; repeatable.",
     ),
     sizes: List[str] = typer.Option(["240x320", "480x640"], "--size", help="Image sizes HxW."),
     points: List[int] = typer.Option([20000, 50000], "--points", help="Stage-0 point counts."),

@@ -54,6 +54,10 @@ def eval_command(
         "--prior-translation-m",
         help=f"prior: its camera-centre error, m (default {_P.prior_translation_m:g}).",
     ),
+    search: bool = typer.Option(False, "--search", help="any: the registrar searches the cloud's frame."),
+    up_known: bool = typer.Option(
+        False, "--up-known", help="any --search: tell it the image's up in the moved cloud's frame (IMU-like)."
+    ),
 ) -> None:
     """Register every pair of a split and print IR / FMR / RR / RRE / RTE per scene and their mean."""
     chosen = make_protocol(
@@ -63,6 +67,7 @@ def eval_command(
         any_translation_m=any_translation_m,
         prior_rotation_deg=prior_rotation_deg,
         prior_translation_m=prior_translation_m,
+        flags={"search": search, "up_known": up_known},
     )
     from m23d_infer.dataset import check_files, metadata_root, read_metadata, subsample
     from m23d_infer.evaluate import evaluate
@@ -99,10 +104,16 @@ def eval_command(
         typer.echo(f"{'per-pair results' if pairs else 'summary'} in {out}")
 
 
-def make_protocol(name: str, seed: int, **sizes: Optional[float]) -> EvalProtocol:
-    """The EvalProtocol of the options; a size given for another protocol than ``name`` is a user error."""
+def make_protocol(name: str, seed: int, flags: dict[str, bool] | None = None, **sizes: Optional[float]) -> EvalProtocol:
+    """The EvalProtocol of the options; a size given for another protocol than ``name`` is a user error, and so
+    is a flag (``search``, ``up_known``) outside ``any``."""
     for option, size in sizes.items():
         if size is not None and not option.startswith(f"{name}_"):
             flag = "--" + option.replace("_", "-")
             raise fail(f"{flag} sizes the {option.split('_')[0]!r} protocol; add --protocol {option.split('_')[0]}")
-    return EvalProtocol(name=name, seed=seed, **{k: float(v) for k, v in sizes.items() if v is not None})
+    on = {k: True for k, v in (flags or {}).items() if v}
+    if on and name != "any":
+        raise fail(f"{', '.join('--' + k.replace('_', '-') for k in on)}: only with --protocol any")
+    if on.get("up_known") and not on.get("search"):
+        raise fail("--up-known tells the frame search the up axis: add --search")
+    return EvalProtocol(name=name, seed=seed, **{k: float(v) for k, v in sizes.items() if v is not None}, **on)

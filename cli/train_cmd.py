@@ -27,7 +27,13 @@ def _parse_set(items: List[str]) -> dict:
 
 @user_errors
 def train(
-    config: Preset = typer.Option(Preset("lite"), "--config", "-c", help="Matcher preset (lite: the bundled model's)."),
+    config: Preset = typer.Option(
+        Preset("lite"),
+        "--config",
+        "-c",
+        metavar="PRESET",
+        help=f"Matcher preset, one of {', '.join(p.value for p in Preset)} (lite: the bundled model's).",
+    ),
     data: Path = typer.Option(
         ..., "--data", "-d", help="Metadata folder with train.pkl (and val.pkl), 2D3D-MATR format."
     ),

@@ -76,6 +76,8 @@ REGISTER_KEYS = (
     "prior_points",
     "moved_from_prior_deg",
     "moved_from_prior_m",
+    "search_tried",
+    "search_best",
 )
 
 
@@ -386,6 +388,8 @@ def error_record(item_id: str, exc: BaseException) -> dict:
         "prior_points": None,
         "moved_from_prior_deg": None,
         "moved_from_prior_m": None,
+        "search_tried": None,
+        "search_best": None,
         "error": message,
         "warnings": [],
     }
@@ -477,10 +481,9 @@ class PairWorker:
         try:
             pair = load_pair(entry, root, self._k_cache)
             case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
-            prior = {} if case.T_init is None else {"T_init": case.T_init}
             t = time.perf_counter()
             reg = self.registrar.register(
-                pair.image, case.cloud, pair.K, depth=pair.depth if use_depth else None, **prior
+                pair.image, case.cloud, pair.K, depth=pair.depth if use_depth else None, **case.register_kwargs()
             )
             return reg, time.perf_counter() - t
         except Exception as exc:
@@ -677,7 +680,7 @@ class _OrderedReplay:
         self._next = 0
         self.seconds: list[float] = []
 
-    def register(self, image, cloud, K, depth=None, T_init=None):
+    def register(self, image, cloud, K, depth=None, **_protocol_kwargs):
         i, self._next = self._next, self._next + 1
         while i not in self._ready:
             j, res = next(self._stream)

@@ -39,6 +39,7 @@ class ImageBackboneConfig:
     encoder: str = "resnet_fpn"  # one of IMAGE_ENCODERS
     freeze_encoder: bool = True  # pretrained encoders: keep the trunk's weights fixed (no backward through it)
     decoder_dims: tuple[int, ...] = (64, 32)  # pretrained encoders: decoder widths at 1/4 and 1/2
+    decoder_stem_dim: int = 0  # pretrained encoders: channels of a trainable stem on the image at 1/2 (0 = none)
 
     def __post_init__(self) -> None:
         if self.encoder not in IMAGE_ENCODERS:
@@ -146,6 +147,11 @@ class MatchingConfig:
     prior_margin_deg: float = 20.0
     prior_max_range: float = 8.0
     prior_min_points: int = 100
+    # Frame search (Registrar.register(..., search=True), m23d_infer.hypotheses): search_headings guesses
+    # of the heading per up axis, the cloud's centre search_distance_m ahead of each guessed camera (the
+    # training fragments' centres lie 1.3-3.0 m ahead, median 1.8 m). Unused without search.
+    search_headings: int = 12
+    search_distance_m: float = 1.8
 
     def __post_init__(self) -> None:
         _check_matching(self)
@@ -176,6 +182,8 @@ _MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "prior_margin_deg": (0.0, 180.0, True, True),
     "prior_max_range": (0.0, float("inf"), False, False),
     "prior_min_points": (1, float("inf"), True, False),
+    "search_headings": (1, float("inf"), True, False),
+    "search_distance_m": (0.0, float("inf"), False, False),
 }
 
 
@@ -407,6 +415,13 @@ def lite_effnet_config() -> MatcherConfig:
     return cfg.replace(name="lite-effnet", image=dataclasses.replace(cfg.image, encoder="efficientnet_lite0"))
 
 
+def lite_xfeat_stem_config() -> MatcherConfig:
+    """`lite-xfeat` whose decoder also sees a trainable 16-channel stem on the image at 1/2: XFeat's own 1/2 map
+    has 8 channels, too few for pixel-precise fine descriptors."""
+    cfg = lite_xfeat_config()
+    return cfg.replace(name="lite-xfeat-stem", image=dataclasses.replace(cfg.image, decoder_stem_dim=16))
+
+
 def lite_hybrid_config() -> MatcherConfig:
     """`lite` (same geometry, same from-scratch ResNet-FPN) with the frozen XFeat trunk's descriptors added to its
     coarse map through a zero-initialised adapter: a `lite` model loads into it unchanged and starts identical."""
@@ -419,6 +434,7 @@ PRESETS = {
     "small": small_config,
     "lite": lite_config,
     "lite-xfeat": lite_xfeat_config,
+    "lite-xfeat-stem": lite_xfeat_stem_config,
     "lite-effnet": lite_effnet_config,
     "lite-hybrid": lite_hybrid_config,
     "tiny": tiny_config,

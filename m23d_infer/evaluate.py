@@ -21,8 +21,9 @@ camera, so an identity "estimate" would otherwise register some pairs.)
 
 ``protocol`` (:class:`m23d_infer.protocols.EvalProtocol`) says what is done to each pair first: ``near``
 (the default) nothing; ``any`` moves every cloud by a seeded random rigid transform (ground truth updated);
-``prior`` gives the registrar a seeded perturbation of the ground truth as ``register(..., T_init=...)``
-(only then is ``T_init`` passed, so a registrar without that argument runs ``near`` and ``any``).
+``prior`` gives the registrar a seeded perturbation of the ground truth as ``register(..., T_init=...)``, and
+``any`` with ``search`` passes ``register(..., search=True, up=...)`` (only then are these arguments passed, so
+a registrar without them runs ``near`` and plain ``any``).
 """
 
 from __future__ import annotations
@@ -264,12 +265,11 @@ def evaluate(
         for i, e in enumerate(entries):
             pair = load_pair(e, root, k_cache)
             case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
-            prior = {} if case.T_init is None else {"T_init": case.T_init}
             t = time.perf_counter()
             reason = ""
             try:
                 reg = registrar.register(
-                    pair.image, case.cloud, pair.K, depth=pair.depth if use_depth else None, **prior
+                    pair.image, case.cloud, pair.K, depth=pair.depth if use_depth else None, **case.register_kwargs()
                 )
             except M23DError as exc:  # a pair the registrar refuses is a failed pair, not the end of the run
                 reg, reason = None, f"{type(exc).__name__}: {exc}"

@@ -6,6 +6,10 @@
   uniformly in ``[0, any_rotation_deg]`` about a uniformly random axis, then a translation of a length drawn
   uniformly in ``[0, any_translation_m]`` in a uniformly random direction); the ground truth becomes
   ``T_gt @ G^-1``. The registrar gets no prior: the cloud's frame is unknown, as for a user's scan or map.
+  With ``search``, the registrar searches the cloud's frame (``register(..., search=True)``,
+  :mod:`m23d_infer.hypotheses`); with ``up_known`` too, it is told the up axis: the image's up (the camera's
+  -y) expressed in the moved cloud's frame, as a gravity-aligned map and an IMU would give it, leaving only the
+  heading and the position unknown.
 * ``prior``: the stored pair, and the registrar gets a prior ``T_init`` (``register(..., T_init=...)``) that is
   the ground truth perturbed by exactly ``prior_rotation_deg`` (the angle of ``R_init R_gt^T``, about a
   uniformly random axis) and ``prior_translation_m`` (the distance between the two camera centres, in a
@@ -29,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from m23d_infer.errors import ConfigError
+from m23d_infer.hypotheses import IMAGE_UP
 from m23d_infer.prior import axis_angle_matrix, camera_centre
 
 __all__ = ["PROTOCOLS", "EvalProtocol", "ProtocolPair", "random_rigid_transform", "perturb_pose", "invert"]
@@ -39,13 +44,21 @@ PROTOCOLS = ("near", "any", "prior")
 
 @dataclass(frozen=True)
 class ProtocolPair:
-    """What a protocol makes of one pair: the cloud to register, its ground truth, the prior (or None) and
-    the rigid transform applied to the cloud (identity but for ``any``)."""
+    """What a protocol makes of one pair: the cloud to register, its ground truth, the prior (or None), the
+    rigid transform applied to the cloud (identity but for ``any``), and the frame search's arguments."""
 
     cloud: np.ndarray
     T_gt: np.ndarray
     T_init: np.ndarray | None
     G: np.ndarray
+    search: bool = False
+    up: np.ndarray | None = None
+
+    def register_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``Registrar.register`` beyond image, cloud, K and depth."""
+        if self.T_init is not None:
+            return {"T_init": self.T_init}
+        return {"search": True, "up": self.up} if self.search else {}
 
 
 @dataclass(frozen=True)
@@ -58,10 +71,16 @@ class EvalProtocol:
     any_translation_m: float = 2.0
     prior_rotation_deg: float = 15.0
     prior_translation_m: float = 0.5
+    search: bool = False
+    up_known: bool = False
 
     def __post_init__(self) -> None:
         if self.name not in PROTOCOLS:
             raise ConfigError(f"unknown protocol {self.name!r}; choose one of {list(PROTOCOLS)}")
+        if (self.search or self.up_known) and self.name != "any":
+            raise ConfigError("search and up_known belong to the any protocol (--protocol any)")
+        if self.up_known and not self.search:
+            raise ConfigError("up_known tells the frame search the up axis: it needs search")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ConfigError(f"the protocol seed must be a non-negative integer, got {self.seed!r}")
         for name, high in (
@@ -84,7 +103,7 @@ class EvalProtocol:
         d = asdict(self)
         if self.name == "near":
             return {"name": "near"}
-        keep = "any_" if self.name == "any" else "prior_"
+        keep = ("any_", "search", "up_known") if self.name == "any" else ("prior_",)
         return {k: v for k, v in d.items() if k in ("name", "seed") or k.startswith(keep)}
 
     def rng(self, key: str) -> np.random.Generator:
@@ -102,7 +121,9 @@ class EvalProtocol:
         if self.name == "any":
             G = random_rigid_transform(rng, self.any_rotation_deg, self.any_translation_m)
             moved = np.asarray(cloud, np.float64) @ G[:3, :3].T + G[:3, 3]
-            return ProtocolPair(moved, T_gt @ invert(G), None, G)
+            T_moved = T_gt @ invert(G)
+            up = T_moved[:3, :3].T @ np.array(IMAGE_UP) if self.up_known else None
+            return ProtocolPair(moved, T_moved, None, G, self.search, up)
         return ProtocolPair(
             cloud, T_gt, perturb_pose(T_gt, self.prior_rotation_deg, self.prior_translation_m, rng), np.eye(4)
         )

@@ -13,6 +13,7 @@ import numpy as np
 
 from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
+from m23d_infer.hypotheses import IMAGE_UP, parse_up, pose_hypotheses
 from m23d_infer.postprocess.matching import coarse_match, fine_match
 from m23d_infer.postprocess.pnp import PnPResult, reprojection_errors, required_correspondences, solve_pnp
 from m23d_infer.postprocess.refine import refine_pose
@@ -136,6 +137,10 @@ class Registrar:
         depth: np.ndarray | None = None,
         dist: np.ndarray | None = None,
         T_init: np.ndarray | None = None,
+        search: bool = False,
+        up=None,
+        camera_up=None,
+        time_budget_s: float | None = None,
     ) -> Registration:
         """Estimate the pose of the camera that took ``image`` relative to ``cloud``.
 
@@ -159,6 +164,16 @@ class Registrar:
                 cloud's own frame, and ``moved_from_prior_deg`` / ``_m`` say how far it is from the prior.
                 A frustum holding fewer than ``prior_min_points`` points (after voxelisation) gives
                 ``success=False`` with the reason. None (default): no prior, no crop.
+            search: the cloud's frame is unknown (a scan or map in its own frame, no prior): register it
+                seen from each guess of :func:`m23d_infer.hypotheses.pose_hypotheses` (headings about
+                ``up``, or about each axis without one) and keep the accepted pose with the most inliers
+                (else the found pose with the most). ``search_tried`` / ``search_best`` report it, and
+                ``timings`` are the sums over the guesses tried. Not combined with ``T_init``.
+            up: with ``search``, the cloud frame's up axis ("z", "-y", ... or a 3-vector); None: unknown.
+            camera_up: with ``search``, the up direction in the camera frame (an IMU's gravity, negated);
+                None: a level camera, the image's up (0, -1, 0).
+            time_budget_s: with ``search``, stop trying guesses once this many seconds have passed
+                (the guess running then is finished); None: try them all.
 
         Returns:
             Registration with ``T_cam_from_cloud`` (x_cam = R p + t) and ``success``/``reason``.
@@ -170,6 +185,12 @@ class Registrar:
                 depth, distortion or prior (not a finite rigid 4x4), with a message saying what to fix.
             ModelFormatError: the graph failed to run on valid inputs (not an m23d model after all).
         """
+        if search:
+            if T_init is not None:
+                raise ConfigError("search and T_init do not go together: a prior already says where the camera is")
+            return self._register_search(image, cloud, K, depth, dist, up, camera_up, time_budget_s)
+        if up is not None or camera_up is not None or time_budget_s is not None:
+            raise ConfigError("up, camera_up and time_budget_s only apply with search=True")
         cfg = self.config
         prior = None if T_init is None else check_prior(T_init)
         prior_fields: dict = {}  # the Registration's prior_* fields (none without a prior)
@@ -258,6 +279,37 @@ class Registrar:
         )
 
     # ---- helpers ----
+    def _register_search(self, image, cloud, K, depth, dist, up, camera_up, time_budget_s) -> Registration:
+        """``register(search=True)``: every guess of the cloud's frame, the best supported pose."""
+        m = self.config.matching
+        if time_budget_s is not None and not (_is_number(time_budget_s) and time_budget_s > 0):
+            raise ConfigError(f"time_budget_s must be a positive number of seconds or None, got {time_budget_s!r}")
+        pts = validate_cloud(cloud, dtype=np.float64)
+        cam_up = IMAGE_UP if camera_up is None else parse_up(camera_up)
+        guesses = pose_hypotheses(pts, up, m.search_headings, m.search_distance_m, cam_up)
+        start = time.perf_counter()
+        best, best_key, best_index, tried, timings = None, None, -1, 0, {}
+        for i, T_h in enumerate(guesses):
+            if time_budget_s is not None and tried and time.perf_counter() - start > time_budget_s:
+                break
+            reg = self.register(image, to_frame(T_h, pts), K, depth=depth, dist=dist)
+            tried += 1
+            for k, v in reg.timings.items():
+                timings[k] = timings.get(k, 0.0) + v
+            key = (reg.success, reg.pose_found, reg.num_inliers)
+            if best_key is None or key > best_key:
+                best, best_key, best_index = (reg, T_h), key, i
+        reg, T_h = best
+        T = reg.T_cam_from_cloud @ T_h if reg.pose_found else np.eye(4)
+        return replace(
+            reg,
+            T_cam_from_cloud=T,
+            points=from_frame(T_h, reg.points),
+            timings=timings,
+            search_tried=tried,
+            search_best=best_index,
+        )
+
     def _prepare_cloud(self, cloud) -> tuple[np.ndarray, np.ndarray | None]:
         """Validate, (re-centre,) voxelise and cap the cloud -> (stage-0 points f32, centre or None)."""
         cfg = self.config
@@ -426,3 +478,7 @@ class Registrar:
 
 def _is_int(x) -> bool:
     return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and np.isfinite(x)

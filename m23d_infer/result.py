@@ -41,6 +41,8 @@ class Registration:
         moved_from_prior_deg, moved_from_prior_m: how far the pose found is from the prior: the angle of
             ``R R_init^T`` (degrees) and the distance between the two camera centres (m); None when no pose
             was found. Both are independent of the cloud's frame.
+        search_tried, search_best: with ``register(..., search=True)``, how many guesses of the cloud's frame
+            were registered and the index of the one kept (``m23d_infer.hypotheses``); None without search.
     """
 
     T_cam_from_cloud: np.ndarray
@@ -58,6 +60,8 @@ class Registration:
     prior_points: int | None = None
     moved_from_prior_deg: float | None = None
     moved_from_prior_m: float | None = None
+    search_tried: int | None = None
+    search_best: int | None = None
 
     @property
     def R(self) -> np.ndarray:
@@ -91,6 +95,8 @@ class Registration:
             "prior_points": None if self.prior_points is None else int(self.prior_points),
             "moved_from_prior_deg": _float_or_none(self.moved_from_prior_deg),
             "moved_from_prior_m": _float_or_none(self.moved_from_prior_m),
+            "search_tried": self.search_tried,
+            "search_best": self.search_best,
         }
 
 

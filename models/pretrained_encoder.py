@@ -10,7 +10,11 @@ pass on it. A small trainable decoder turns its maps at 1/2, 1/4 and 1/8 into th
            (XFeat: 8, 24, 64 channels; EfficientNet-Lite0: 16, 24, 40)
     coarse = adapter(eighth)                                    (1, coarse_dim, H/8, W/8)
     d4 = smooth4(lateral4(quarter) + up2(reduce4(coarse)))      (1, decoder_dims[0], H/4, W/4)
-    d2 = smooth2(lateral2(half) + up2(reduce2(d4)))             (1, decoder_dims[1], H/2, W/2)
+    d2 = smooth2(lateral2(half) + up2(reduce2(d4)) [+ stem(image)])  (1, decoder_dims[1], H/2, W/2)
+
+``stem`` (``decoder_stem_dim`` > 0): a trainable conv stem on the image at 1/2 whose last 1x1 projection
+starts at zero, so a model without it loads unchanged and starts identical (XFeat's own 1/2 map has only
+8 channels, thin for pixel-precise fine descriptors).
     fine = conv3x3(d2 at the fine stride)                       (1, fine_dim, H/s, W/s)
 
 Same interface as :class:`m23d.models.image_backbone.ImageBackbone`. The trunk's weights are part of
@@ -89,8 +93,9 @@ class _DecoderLevel(nn.Module):
         self.reduce = nn.Conv2d(top_dim, dim, 1, bias=False)
         self.smooth = nn.Sequential(ConvBlock(dim, dim, 3, 1, cfg), nn.Conv2d(dim, dim, 3, padding=1))
 
-    def forward(self, skip: torch.Tensor, top: torch.Tensor) -> torch.Tensor:
-        return self.smooth(self.lateral(skip) + _up2(self.reduce(top)))
+    def forward(self, skip: torch.Tensor, top: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        x = self.lateral(skip) + _up2(self.reduce(top))
+        return self.smooth(x if extra is None else x + extra)
 
 
 class PretrainedImageEncoder(nn.Module):
@@ -104,6 +109,12 @@ class PretrainedImageEncoder(nn.Module):
             self.trunk.requires_grad_(False)
         d4, d2 = cfg.decoder_dims
         c2, c4, c8 = self.trunk.channels
+        s = cfg.decoder_stem_dim
+        self.stem = None
+        if s > 0:
+            self.stem = nn.Sequential(ConvBlock(1, s, 3, 2, cfg), ConvBlock(s, s, 3, 1, cfg), nn.Conv2d(s, d2, 1))
+            nn.init.zeros_(self.stem[-1].weight)
+            nn.init.zeros_(self.stem[-1].bias)
         self.adapter = nn.Sequential(
             ConvBlock(c8, cfg.coarse_dim, 3, 1, cfg), nn.Conv2d(cfg.coarse_dim, cfg.coarse_dim, 1)
         )
@@ -129,7 +140,8 @@ class PretrainedImageEncoder(nn.Module):
         else:
             half, quarter, eighth = self.trunk(image)
         coarse = self.adapter(eighth)
-        d2 = self.level2(half, self.level4(quarter, coarse))
+        stem = None if self.stem is None else self.stem(image)
+        d2 = self.level2(half, self.level4(quarter, coarse), stem)
         if fine_stride == 1:
             fine = self.fine_out(_up2(d2))
         else:

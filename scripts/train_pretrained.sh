@@ -8,11 +8,15 @@
 #   3. the main run (STAGE=main): resume the chosen encoder's run for MINUTES of wall clock
 #   4. the hybrid run (STAGE=hybrid): lite's own encoder plus the frozen XFeat descriptors on its coarse map
 #      (preset lite-hybrid, starting exactly as lite-m23d-720), started or resumed for MINUTES
-# Usage: bash scripts/train_pretrained.sh compare|main|hybrid [MINUTES]     (after scripts/setup.sh)
+#   5. the stem run (STAGE=stem): lite-xfeat plus a trainable stem at 1/2 in its decoder (preset
+#      lite-xfeat-stem), started from the XFeat comparison run (it starts identical to it) or resumed
+#   6. the real-only fork (STAGE=hybrid-real): the hybrid's weights trained on RedKitchen alone, validated on
+#      val_kitchen (how fast the training room's new views are learned)
+# Usage: bash scripts/train_pretrained.sh compare|main|hybrid|stem|hybrid-real [MINUTES]   (after scripts/setup.sh)
 # Environment: CMP_STEPS (600), REAL_REPEAT (8), ENCODER (xfeat; the main run's), MAIN_STEPS (80000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-stage=${1:?usage: train_pretrained.sh compare|main [MINUTES]}
+stage=${1:?usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real [MINUTES]}
 minutes=${2:-100}
 cmp_steps=${CMP_STEPS:-600}
 real_repeat=${REAL_REPEAT:-8}
@@ -29,6 +33,16 @@ source .venv/bin/activate
 common=(--data "$mix/metadata" --init-from "$init" --lr 1e-4 --epoch-pairs 300 --max-val-pairs 40
         --set photometric=true --threads 1 --workers 1 --no-progress)
 
+# train_for CONFIG RUN DATA START...: train (started or resumed) for MINUTES of wall clock, appending to RUN.log
+train_for() {
+  local config=$1 run=$2 data=$3 status=0
+  shift 3
+  timeout -s INT -k 5m "${minutes}m" m23d train --config "$config" --data "$data" --out "$run" "$@" \
+    --epoch-pairs 300 --max-val-pairs 40 --set photometric=true --threads 1 --workers 1 --no-progress \
+    --max-steps "${MAIN_STEPS:-80000}" >> "$run.log" 2>&1 || status=$?
+  [ "$status" = 0 ] || [ "$status" = 124 ] || { echo "error: training exited with $status" >&2; exit "$status"; }
+}
+
 if [ "$stage" = compare ]; then
   for pair in lite:lite xfeat:lite-xfeat effnet:lite-effnet; do
     name=${pair%%:*} config=${pair#*:}
@@ -42,11 +56,7 @@ if [ "$stage" = compare ]; then
     --max-pairs 60 --json docs/training/encoders-$cmp_steps.json | tee docs/training/encoders-$cmp_steps.md
 elif [ "$stage" = main ]; then
   run=runs/cmp-${ENCODER:-xfeat}
-  status=0
-  timeout -s INT -k 5m "${minutes}m" m23d train --config "lite-${ENCODER:-xfeat}" --data "$mix/metadata" \
-    --out "$run" --resume "$run" --max-steps "${MAIN_STEPS:-80000}" --threads 1 --workers 1 --no-progress \
-    >> "$run.log" 2>&1 || status=$?
-  [ "$status" = 0 ] || [ "$status" = 124 ] || { echo "error: training exited with $status" >&2; exit "$status"; }
+  train_for "lite-${ENCODER:-xfeat}" "$run" "$mix/metadata" --resume "$run"
 elif [ "$stage" = hybrid ]; then
   run=runs/lite-hybrid
   start=(--resume "$run")
@@ -57,11 +67,20 @@ elif [ "$stage" = hybrid ]; then
       start=(--init-from "$init" --init-partial --lr 5e-5)
     fi
   fi
-  status=0
-  timeout -s INT -k 5m "${minutes}m" m23d train --config lite-hybrid --data "$mix/metadata" --out "$run" "${start[@]}" \
-    --epoch-pairs 300 --max-val-pairs 40 --set photometric=true --threads 1 --workers 1 --no-progress \
-    --max-steps "${MAIN_STEPS:-80000}" >> "$run.log" 2>&1 || status=$?
-  [ "$status" = 0 ] || [ "$status" = 124 ] || { echo "error: training exited with $status" >&2; exit "$status"; }
+  train_for lite-hybrid "$run" "$mix/metadata" "${start[@]}"
+elif [ "$stage" = stem ]; then
+  run=runs/lite-xfeat-stem
+  start=(--resume "$run")
+  [ -f "$run/last.pt" ] || start=(--init-from runs/cmp-xfeat/last.pt --init-partial --lr 1e-4)
+  train_for lite-xfeat-stem "$run" "$mix/metadata" "${start[@]}"
+elif [ "$stage" = hybrid-real ]; then
+  # the hybrid's weights on real RedKitchen frames only, validated on val_kitchen (the training room, new views)
+  run=runs/lite-hybrid-real kitchen=datasets/real/metadata-kitchen
+  mkdir -p "$kitchen"
+  ln -sf ../metadata/train.pkl "$kitchen/train.pkl" && ln -sf ../metadata/val_kitchen.pkl "$kitchen/val.pkl"
+  start=(--resume "$run")
+  [ -f "$run/last.pt" ] || start=(--init-from runs/lite-hybrid/last.pt --lr 5e-5)
+  train_for lite-hybrid "$run" "$kitchen" "${start[@]}"
 else
-  echo "usage: train_pretrained.sh compare|main|hybrid [MINUTES]" >&2; exit 2
+  echo "usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real [MINUTES]" >&2; exit 2
 fi

@@ -132,7 +132,14 @@ def test_protocol_settings_are_checked():
         "prior_rotation_deg": 15.0,
         "prior_translation_m": 0.5,
     }
-    assert set(EvalProtocol("any").to_dict()) == {"name", "seed", "any_rotation_deg", "any_translation_m"}
+    assert set(EvalProtocol("any").to_dict()) == {
+        "name",
+        "seed",
+        "any_rotation_deg",
+        "any_translation_m",
+        "search",
+        "up_known",
+    }
 
 
 def test_the_draws_are_seeded_per_pair_and_of_the_asked_size():
@@ -280,7 +287,14 @@ def test_cli_eval_protocols(split, tmp_path, monkeypatch):
     )
     assert res.exit_code == 0, res.output
     rep = json.loads(out.read_text())
-    assert rep["protocol"] == {"name": "any", "seed": 3, "any_rotation_deg": 90.0, "any_translation_m": 2.0}
+    assert rep["protocol"] == {
+        "name": "any",
+        "seed": 3,
+        "any_rotation_deg": 90.0,
+        "any_translation_m": 2.0,
+        "search": False,
+        "up_known": False,
+    }
     assert rep["mean"]["rr"] == 1.0 and "protocol any" in res.stdout
     assert all(kw == {} for _, kw in state["made"].calls)
     state["use_prior"] = True

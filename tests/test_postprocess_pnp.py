@@ -83,3 +83,37 @@ def test_cv2_error_is_caught(monkeypatch):
     monkeypatch.setattr(pnp, "_ransac", boom)
     res = pnp.solve_pnp(pix, pts, bench.K, None, MatchingConfig())
     assert not res.success and "OpenCV could not solve PnP" in res.reason
+
+
+def test_the_mirror_checks_budget_follows_the_fit_to_beat():
+    """A mirrored fit must explain MIRROR_FACTOR x the pose's inliers; the budget is RANSAC's count for that
+    inlier ratio at the configured confidence, capped at MIRROR_ITERATIONS."""
+    mirror_iterations = pnp.mirror_iterations
+    n, conf = 400, 0.99999
+    w = pnp.MIRROR_FACTOR * 100 / n
+    expected = int(np.ceil(np.log(1 - conf) / np.log(1 - w**pnp.RANSAC_SAMPLE_SIZE)))
+    assert mirror_iterations(100, n, conf) == expected < pnp.MIRROR_ITERATIONS
+    assert mirror_iterations(0, n, conf) == mirror_iterations(5, n, conf) == pnp.MIRROR_ITERATIONS  # weak: full budget
+    assert mirror_iterations(n // 2, n, conf) == 1  # no mirrored fit can have 2x half of them
+    budgets = [mirror_iterations(k, n, conf) for k in range(1, 200, 7)]
+    assert budgets == sorted(budgets, reverse=True)
+
+
+def test_a_mirrored_cloud_is_still_caught_beside_a_weak_pose():
+    """60 % exact correspondences of the reflected cloud plus 40 % random: refused with the mirror's reason."""
+    rng = np.random.default_rng(1)
+    K = np.array([[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1.0]])
+    cam = rng.uniform([-2, -1.5, 2], [2, 1.5, 6], (300, 3))
+    pix = cam @ K.T
+    pix = pix[:, :2] / pix[:, 2:]
+    pts = -cam  # the cloud as a point reflection: only the mirrored pose explains it
+    noise = rng.uniform([-3, -3, -3], [3, 3, 3], (200, 3))
+    res = pnp.solve_pnp(
+        np.concatenate([pix, rng.uniform([0, 0], [640, 480], (200, 2))]),
+        np.concatenate([pts, noise]),
+        K,
+        None,
+        MatchingConfig(),
+        seed=0,
+    )
+    assert not res.success and "mirrored cloud" in res.reason

@@ -60,7 +60,7 @@ def test_python_example_runs_with_the_bundled_model():
 
 
 def test_batch_example_registers_the_manifest(tmp_path):
-    block = _code_block("Pose prior and many frames", "bash")
+    block = _code_block("Pose prior", "bash")
     first = block.splitlines()[0].split("#")[0].strip()
     assert first.startswith("m23d register-batch examples/batch.csv -o results.jsonl")
     out = tmp_path / "results.jsonl"

@@ -107,6 +107,28 @@ def test_fine_stride_equals_subsampling_the_full_map(stride):
         torch.testing.assert_close(strided, half[..., :: stride // 2, :: stride // 2])
 
 
+def test_the_decoder_stem_starts_silent_then_trains():
+    """A stem-less model's weights load by name into one with a stem; both give the same maps until the stem's
+    zero-initialised projection learns, and the stem gets gradients (its projection first)."""
+    from m23d.models.pretrained_encoder import PretrainedImageEncoder
+
+    cfg = _xfeat_tiny().image
+    plain = PretrainedImageEncoder(cfg).eval()
+    stemmed = PretrainedImageEncoder(cfg.__class__(**{**cfg.__dict__, "decoder_stem_dim": 8})).eval()
+    missing, unexpected = stemmed.load_state_dict(plain.state_dict(), strict=False)
+    assert all(k.startswith("stem.") for k in missing) and missing and not unexpected
+    image = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        for a, b in zip(plain(image, fine_stride=2), stemmed(image, fine_stride=2)):
+            torch.testing.assert_close(a, b)
+    _, fine = stemmed.train()(image, fine_stride=2)
+    fine.square().mean().backward()
+    assert stemmed.stem[-1].weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        stemmed.stem[-1].weight.normal_()
+        assert not torch.allclose(stemmed(image, fine_stride=2)[1], plain(image, fine_stride=2)[1])
+
+
 def test_lite_xfeat_keeps_lites_tokens_and_fine_pixels():
     lite, lx = get_config("lite"), get_config("lite-xfeat")
     assert lx.token_grid() == lite.token_grid()

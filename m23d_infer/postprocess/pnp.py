@@ -53,9 +53,12 @@ assert set(PNP_METHODS) == set(_USAC) | set(_CLASSIC), "PNP_METHOD_NAMES and the
 MIRROR_CHECK_BELOW = 0.5
 #: ... and fails the pose when the mirrored cloud has more than this many times its inliers.
 MIRROR_FACTOR = 2.0
-#: RANSAC iterations of the mirror check (a mirrored fit worth reporting has a high inlier ratio and
-#: converges in far fewer; 5000 find a 10 %-inlier fit with 99 % probability).
+#: RANSAC iterations of the mirror check at most (5000 find a 10 %-inlier fit with 99 % probability); fewer
+#: when the fit to beat is strong (:func:`mirror_iterations`).
 MIRROR_ITERATIONS = 5000
+#: Correspondences per RANSAC sample assumed by :func:`mirror_iterations` (P3P takes 3, plus 1 to choose
+#: among its solutions: the larger count, so the budget errs on the side of more iterations).
+RANSAC_SAMPLE_SIZE = 4
 _LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-10)
 
 
@@ -147,6 +150,21 @@ def _ransac(method, obj, img, K, dist, cfg: MatchingConfig, seed: int):
     return bool(ok), rvec, tvec, (np.zeros(0, np.int64) if inl is None else np.asarray(inl).reshape(-1))
 
 
+def mirror_iterations(num_inliers: int, n: int, confidence: float) -> int:
+    """RANSAC iterations that find, with probability ``confidence``, a mirrored fit worth reporting.
+
+    Such a fit has more than ``MIRROR_FACTOR * num_inliers`` of the ``n`` correspondences as inliers, so an
+    inlier ratio w > MIRROR_FACTOR * num_inliers / n; the standard count log(1 - confidence) / log(1 - w**s)
+    (s = ``RANSAC_SAMPLE_SIZE``) for that w, capped at ``MIRROR_ITERATIONS``. The mirrored cloud usually
+    fits nothing, and RANSAC then runs its whole budget: this makes the check cheap after a strong pose."""
+    w = min(MIRROR_FACTOR * max(num_inliers, 1) / max(n, 1), 1.0)
+    fail = 1.0 - w**RANSAC_SAMPLE_SIZE
+    if fail <= 0.0:
+        return 1
+    needed = np.log1p(-min(confidence, 1.0 - 1e-12)) / np.log(fail)
+    return int(min(MIRROR_ITERATIONS, max(1, np.ceil(needed))))
+
+
 def required_correspondences(cfg: MatchingConfig) -> int:
     """The fewest correspondences a pose is fitted from: ``min_correspondences``, and PnP's 4 at least."""
     return max(int(cfg.min_correspondences), 4)
@@ -204,7 +222,8 @@ def solve_pnp(
         if check_mirror and res.num_inliers < MIRROR_CHECK_BELOW * n:
             # Correspondences of points behind the camera (or of a mirrored, left-handed cloud) fit the
             # point-reflected cloud -p: x_cam = R (-p) - t. A rigid pose explains only a few of them.
-            quick = replace(cfg, pnp_iterations=min(int(cfg.pnp_iterations), MIRROR_ITERATIONS))
+            budget = mirror_iterations(res.num_inliers, n, float(cfg.pnp_confidence))
+            quick = replace(cfg, pnp_iterations=min(int(cfg.pnp_iterations), budget))
             mirrored = _solve(method, -obj, img, Kd, dd, quick, seed, need)
             if mirrored.num_inliers >= need and mirrored.num_inliers > MIRROR_FACTOR * max(res.num_inliers, 1):
                 return PnPResult(

@@ -10,6 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from stubs import acceptance_record
 
 _spec = importlib.util.spec_from_file_location(
     "calibrate_acceptance", Path(__file__).parents[1] / "bench" / "calibrate_acceptance.py"
@@ -17,24 +18,6 @@ _spec = importlib.util.spec_from_file_location(
 cal = importlib.util.module_from_spec(_spec)
 sys.modules[_spec.name] = cal  # dataclasses look their module up
 _spec.loader.exec_module(cal)
-
-
-def rec(kind="matched", scene="a", inl=50, n=100, cov=0.5, rmse=0.02, found=True):
-    return {
-        "split": "val",
-        "kind": kind,
-        "scene": scene,
-        "cloud_scene": scene,
-        "image_file": "",
-        "cloud_file": "",
-        "pose_found": found,
-        "num_correspondences": n,
-        "num_inliers": inl,
-        "inlier_ratio": inl / n if n else 0.0,
-        "coverage": cov,
-        "rmse": rmse if kind == "matched" else math.inf,
-        "reason": "",
-    }
 
 
 def synthetic_records(seed=0, n_real=200, n_mism=200):
@@ -45,24 +28,30 @@ def synthetic_records(seed=0, n_real=200, n_mism=200):
         scene = "ab"[i % 2]
         if rng.random() < 0.8:  # right pose
             inl = int(rng.integers(25, 200))
-            out.append(rec("matched", scene, inl, inl * 3, cov=rng.uniform(0.3, 0.9), rmse=rng.uniform(0.005, 0.08)))
+            out.append(
+                acceptance_record(
+                    "matched", scene, inl, inl * 3, cov=rng.uniform(0.3, 0.9), rmse=rng.uniform(0.005, 0.08)
+                )
+            )
         else:  # wrong pose
             inl = int(rng.integers(4, 30))
-            out.append(rec("matched", scene, inl, 200, cov=rng.uniform(0.05, 0.3), rmse=rng.uniform(0.2, 3.0)))
+            out.append(
+                acceptance_record("matched", scene, inl, 200, cov=rng.uniform(0.05, 0.3), rmse=rng.uniform(0.2, 3.0))
+            )
     for i in range(n_mism):
         inl = int(rng.integers(4, 24))
-        out.append(rec("mismatched", "ab"[i % 2], inl, 200, cov=rng.uniform(0.0625, 0.25)))
+        out.append(acceptance_record("mismatched", "ab"[i % 2], inl, 200, cov=rng.uniform(0.0625, 0.25)))
     return out
 
 
 def test_rule_evaluation_by_hand():
     records = [
-        rec(scene="a", inl=40, n=100, cov=0.5, rmse=0.01),  # right, accepted by both rules below
-        rec(scene="a", inl=8, n=100, cov=0.1, rmse=0.05),  # right, lost by the strict rule
-        rec(scene="b", inl=30, n=100, cov=0.3, rmse=0.5),  # wrong pose, accepted by both
-        rec(scene="b", inl=0, n=0, cov=0.0, rmse=math.inf, found=False),
-        rec("mismatched", "a", inl=10, n=100, cov=0.2),
-        rec("mismatched", "b", inl=35, n=100, cov=0.4),
+        acceptance_record(scene="a", inl=40, n=100, cov=0.5, rmse=0.01),  # right, accepted by both rules below
+        acceptance_record(scene="a", inl=8, n=100, cov=0.1, rmse=0.05),  # right, lost by the strict rule
+        acceptance_record(scene="b", inl=30, n=100, cov=0.3, rmse=0.5),  # wrong pose, accepted by both
+        acceptance_record(scene="b", inl=0, n=0, cov=0.0, rmse=math.inf, found=False),
+        acceptance_record("mismatched", "a", inl=10, n=100, cov=0.2),
+        acceptance_record("mismatched", "b", inl=35, n=100, cov=0.4),
     ]
     loose = cal.evaluate_rule(records, cal.Rule(4, 0.0, 0.0))
     # RR per scene: a = 2/2, b = 0/2 -> 0.5
@@ -75,8 +64,8 @@ def test_rule_evaluation_by_hand():
     assert strict["false_success_mismatched"] == pytest.approx(0.5)
     assert strict["wrong_among_successes"] == pytest.approx(0.5)
     # the comparisons are the Registrar's: >= passes
-    assert cal.accepts([rec(inl=12, n=60, cov=0.25)], cal.Rule(12, 0.2, 0.25)).tolist() == [True]
-    assert cal.accepts([rec(inl=12, n=60, cov=0.25, found=False)], cal.Rule()).tolist() == [False]
+    assert cal.accepts([acceptance_record(inl=12, n=60, cov=0.25)], cal.Rule(12, 0.2, 0.25)).tolist() == [True]
+    assert cal.accepts([acceptance_record(inl=12, n=60, cov=0.25, found=False)], cal.Rule()).tolist() == [False]
 
 
 def test_choose_rule_meets_targets_on_synthetic_records():
@@ -95,8 +84,8 @@ def test_choose_rule_meets_targets_on_synthetic_records():
 
 def test_choose_rule_reports_infeasible():
     # mismatched pairs look exactly like right ones: no rule separates them
-    records = [rec(scene="ab"[i % 2], inl=50, n=100, cov=0.5) for i in range(50)]
-    records += [rec("mismatched", "ab"[i % 2], inl=50, n=100, cov=0.5) for i in range(50)]
+    records = [acceptance_record(scene="ab"[i % 2], inl=50, n=100, cov=0.5) for i in range(50)]
+    records += [acceptance_record("mismatched", "ab"[i % 2], inl=50, n=100, cov=0.5) for i in range(50)]
     chosen, _, feasible = cal.choose_rule(records)
     assert not feasible and chosen["false_success_mismatched"] <= 0.02  # the bound holds: nothing is accepted
     assert chosen["rr"] == 0
@@ -104,8 +93,8 @@ def test_choose_rule_reports_infeasible():
 
 def test_choose_rule_keeps_false_success_bound_when_rr_budget_cannot_be_met():
     # right poses: half look like mismatched pairs (coverage 0.25), half stand out (coverage 0.75)
-    records = [rec(scene="ab"[i % 2], inl=50, n=100, cov=0.25 if i % 4 < 2 else 0.75) for i in range(40)]
-    records += [rec("mismatched", "ab"[i % 2], inl=50, n=100, cov=0.25) for i in range(40)]
+    records = [acceptance_record(scene="ab"[i % 2], inl=50, n=100, cov=0.25 if i % 4 < 2 else 0.75) for i in range(40)]
+    records += [acceptance_record("mismatched", "ab"[i % 2], inl=50, n=100, cov=0.25) for i in range(40)]
     chosen, _, feasible = cal.choose_rule(records)
     assert not feasible  # keeping FS <= 2 % loses half the RR
     assert chosen["false_success_mismatched"] == 0 and chosen["rr"] == pytest.approx(0.5)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import math
 import os
 import shutil
 import sys
@@ -17,6 +16,7 @@ from pathlib import Path
 import click
 import pytest
 import typer
+from stubs import acceptance_record
 from typer.testing import CliRunner
 
 from m23d.cli import choices
@@ -125,24 +125,8 @@ def test_quantize_never_replaces_an_existing_output_without_force(tiny_model_pat
 
 # --------------------------------------------------------------------------- the calibrated rule in a checkpoint
 def _records():
-    def rec(kind, scene, inl, n, cov, rmse):
-        return {
-            "split": "val",
-            "kind": kind,
-            "scene": scene,
-            "cloud_scene": scene,
-            "image_file": "",
-            "cloud_file": "",
-            "pose_found": True,
-            "num_correspondences": n,
-            "num_inliers": inl,
-            "inlier_ratio": inl / n,
-            "coverage": cov,
-            "rmse": rmse,
-        }
-
-    real = [rec("matched", s, 120, 240, 0.75, 0.02) for s in "abab"]
-    mismatched = [rec("mismatched", s, 9, 200, 0.125, math.inf) for s in "abab"]
+    real = [acceptance_record("matched", s, 120, 240, 0.75, 0.02) for s in "abab"]
+    mismatched = [acceptance_record("mismatched", s, 9, 200, 0.125) for s in "abab"]
     return real + mismatched
 
 

@@ -6,10 +6,11 @@ and the Ray/batch path (``evaluate_batch``) applies the same transforms in its w
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 
 import numpy as np
 import pytest
+from stubs import StubRegistration
 from typer.testing import CliRunner
 
 from m23d.cli.app import app
@@ -20,17 +21,6 @@ from m23d_infer.evaluate import evaluate
 from m23d_infer.metrics import backproject_pixels
 from m23d_infer.prior import axis_angle_matrix, pose_difference, rotation_angle_deg, to_frame
 from m23d_infer.protocols import PROTOCOLS, EvalProtocol, invert, perturb_pose, random_rigid_transform
-
-
-@dataclass
-class _Reg:
-    T_cam_from_cloud: np.ndarray
-    pixels: np.ndarray
-    points: np.ndarray
-    success: bool = True
-    reason: str = ""
-    pose_found: bool = True
-    timings: dict = field(default_factory=lambda: {"total": 0.001})
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -66,7 +56,7 @@ class Oracle:
         T = p.T_cam_from_cloud
         pts = to_frame(G, (X - T[:3, 3]) @ T[:3, :3])
         T_est = np.asarray(kw["T_init"]) if self.use_prior else T @ self.delta @ invert(G)
-        return _Reg(T_est, pix, pts)
+        return StubRegistration(T_est, pix, pts)
 
 
 class Recorder:
@@ -83,7 +73,7 @@ class Recorder:
         v, u = np.nonzero(p.depth > 0)
         n = min(len(u[::5]), len(cloud))
         pix = np.stack([u, v], 1)[::5][:n].astype(float)
-        return _Reg(p.T_cam_from_cloud @ _delta(), pix, np.asarray(cloud)[:n])
+        return StubRegistration(p.T_cam_from_cloud @ _delta(), pix, np.asarray(cloud)[:n])
 
 
 def _delta(deg=0.5, t=(0.02, 0.0, 0.0)):

@@ -1,11 +1,11 @@
 """evaluate() end to end on a tiny synthetic split, with stub registrars (the metric plumbing)."""
 
 import json
-from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
 import typer
+from stubs import StubRegistration
 from typer.testing import CliRunner
 
 from m23d.data.benchmark import BenchmarkRecipe, build_benchmark
@@ -13,17 +13,6 @@ from m23d_infer.dataset import load_pair, metadata_root, read_metadata, write_me
 from m23d_infer.errors import DataError, InputShapeError
 from m23d_infer.evaluate import evaluate
 from m23d_infer.metrics import backproject_pixels
-
-
-@dataclass
-class _Reg:
-    T_cam_from_cloud: np.ndarray
-    pixels: np.ndarray
-    points: np.ndarray
-    success: bool = True
-    reason: str = ""
-    pose_found: bool = True
-    timings: dict = field(default_factory=lambda: {"total": 0.001})
 
 
 def _rot_x(deg):
@@ -53,8 +42,8 @@ class StubRegistrar:
         T = p.T_cam_from_cloud
         pts = (X - T[:3, 3]) @ T[:3, :3]
         if self.mode == "identity-failure":  # the Registrar's "no pose found" placeholder
-            return _Reg(np.eye(4), pix, pts, success=False, reason="pnp failed", pose_found=False)
-        return _Reg(T @ self.delta, pix, pts)
+            return StubRegistration(np.eye(4), pix, pts, success=False, reason="pnp failed", pose_found=False)
+        return StubRegistration(T @ self.delta, pix, pts)
 
 
 @pytest.fixture(scope="module")

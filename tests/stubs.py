@@ -1,0 +1,40 @@
+"""Stand-ins shared by several test modules (imported as ``from stubs import ...``; pytest puts tests/ on the path)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class StubRegistration:
+    """What ``evaluate`` reads of a ``Registration``, for stub registrars."""
+
+    T_cam_from_cloud: np.ndarray
+    pixels: np.ndarray
+    points: np.ndarray
+    success: bool = True
+    reason: str = ""
+    pose_found: bool = True
+    timings: dict = field(default_factory=lambda: {"total": 0.001})
+
+
+def acceptance_record(kind="matched", scene="a", inl=50, n=100, cov=0.5, rmse=0.02, found=True) -> dict:
+    """One registration record of ``bench/calibrate_acceptance.py`` (a mismatched pair has no finite RMSE)."""
+    return {
+        "split": "val",
+        "kind": kind,
+        "scene": scene,
+        "cloud_scene": scene,
+        "image_file": "",
+        "cloud_file": "",
+        "pose_found": found,
+        "num_correspondences": n,
+        "num_inliers": inl,
+        "inlier_ratio": inl / n if n else 0.0,
+        "coverage": cov,
+        "rmse": rmse if kind == "matched" else math.inf,
+        "reason": "",
+    }

@@ -129,7 +129,7 @@ class MatchingConfig:
     # refine_radius_px = 0 switches it off.
     refine_radius_px: float = 12.0
     refine_min_radius_px: float = 3.0
-    refine_shrink: float = 0.7
+    refine_shrink: float = 0.25  # 12 -> 3 px in two rounds (bench/results/refine_schedule.json)
     refine_inlier_factor: float = 0.7
     # Acceptance rule (see Registration.success), from bench/calibrate_acceptance.py on synth-v1 val
     # (every 6th pair) with the 12k-step `lite` srlm model: mismatched pairs (image of one scene, cloud

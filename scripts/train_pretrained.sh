@@ -12,11 +12,16 @@
 #      lite-xfeat-stem), started from the XFeat comparison run (it starts identical to it) or resumed
 #   6. the real-only fork (STAGE=hybrid-real): the hybrid's weights trained on RedKitchen alone, validated on
 #      val_kitchen (how fast the training room's new views are learned)
-# Usage: bash scripts/train_pretrained.sh compare|main|hybrid|stem|hybrid-real [MINUTES]   (after scripts/setup.sh)
+#   7. the heading run (STAGE=heading): lite-m23d-720's weights on synth-v1w with every cloud turned by a random
+#      heading (aug_yaw_rad = pi): can the matcher learn clouds of unknown heading, so the frame search needs
+#      fewer guesses
+#   8. the thick-cloud run (STAGE=thick): lite-m23d-720's weights on synth-v1w with Gaussian noise of up to 2 cm on
+#      every training cloud (aug_thickness_m): real fused fragments are thicker than synthetic ones
+# Usage: bash scripts/train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick [MINUTES]   (after scripts/setup.sh)
 # Environment: CMP_STEPS (600), REAL_REPEAT (8), ENCODER (xfeat; the main run's), MAIN_STEPS (80000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-stage=${1:?usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real [MINUTES]}
+stage=${1:?usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick [MINUTES]}
 minutes=${2:-100}
 cmp_steps=${CMP_STEPS:-600}
 real_repeat=${REAL_REPEAT:-8}
@@ -81,6 +86,16 @@ elif [ "$stage" = hybrid-real ]; then
   start=(--resume "$run")
   [ -f "$run/last.pt" ] || start=(--init-from runs/lite-hybrid/last.pt --lr 5e-5)
   train_for lite-hybrid "$run" "$kitchen" "${start[@]}"
+elif [ "$stage" = heading ]; then
+  run=runs/lite-heading
+  start=(--resume "$run")
+  [ -f "$run/last.pt" ] || start=(--init-from "$init" --lr 5e-5 --set aug_yaw_rad=3.141592653589793)
+  train_for lite "$run" datasets/synth-v1w/metadata "${start[@]}"
+elif [ "$stage" = thick ]; then
+  run=runs/lite-thick
+  start=(--resume "$run")
+  [ -f "$run/last.pt" ] || start=(--init-from "$init" --lr 5e-5 --set aug_thickness_m=0.02)
+  train_for lite "$run" datasets/synth-v1w/metadata "${start[@]}"
 else
-  echo "usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real [MINUTES]" >&2; exit 2
+  echo "usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick [MINUTES]" >&2; exit 2
 fi

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from m23d.train.config import TrainConfig
-from m23d.train.dataset import PairDataset, augmentation_transform, find_split, rotation_matrix
+from m23d.train.dataset import PairDataset, augmentation_transform, find_split, rotation_matrix, thicken
 from m23d.train.toy_data import write_box_room_split
 from m23d_infer.config import get_config
 
@@ -105,3 +105,40 @@ def test_require_split_names_what_is_missing(tmp_path):
     assert require_split(tmp_path, "val") == tmp_path / "metadata" / "val.pkl"
     with pytest.raises(DataError, match=r"no train\.pkl in .* \(nor in .*metadata\)"):
         require_split(tmp_path, "train")
+
+
+def test_heading_augmentation_turns_about_the_cloud_vertical_and_leaves_other_runs_unchanged():
+    cloud = np.random.default_rng(1).normal(size=(200, 3)) + [0.5, 0.2, 2.0]
+    plain = augmentation_transform(cloud, TrainConfig(), np.random.default_rng(7))
+    same = augmentation_transform(cloud, TrainConfig(aug_yaw_rad=0.0), np.random.default_rng(7))
+    assert np.array_equal(plain, same)  # no heading turn: the same draws as before the option existed
+    still = TrainConfig(aug_rotation_rad=0.0, aug_translation_std=0.0, aug_yaw_rad=np.pi)
+    yaws = []
+    for seed in range(200):
+        A = augmentation_transform(cloud, still, np.random.default_rng(seed))
+        R = A[:3, :3]
+        assert np.allclose(R @ [0, 1, 0], [0, 1, 0])  # a turn about y only
+        assert np.allclose((cloud @ R.T + A[:3, 3]).mean(0), cloud.mean(0))  # about the centroid
+        yaws.append(np.arctan2(R[0, 2], R[0, 0]))
+    assert max(yaws) > 2.8 and min(yaws) < -2.8  # the whole circle of headings is drawn
+
+
+def test_thickening_noise_has_a_sigma_drawn_per_cloud_and_is_off_by_default(toy):
+    cloud = np.zeros((20000, 3))
+    sigmas = [thicken(cloud, 0.02, np.random.default_rng(s)).std() for s in range(40)]
+    assert 0.0 <= min(sigmas) < 0.005 and 0.015 < max(sigmas) <= 0.0202  # uniform in [0, 2 cm]
+    cfg = get_config("tiny")
+    base = dict(points_cap=1500, aug_noise=0.0, aug_translation_std=0.0, aug_rotation_rad=0.0)
+    plain = PairDataset(
+        find_split(toy, "train"), cfg, TrainConfig(**base), neighbor_limits=(4, 10, 26, 40), augment=True
+    )
+    thick = PairDataset(
+        find_split(toy, "train"),
+        cfg,
+        TrainConfig(**base, aug_thickness_m=0.05),
+        neighbor_limits=(4, 10, 26, 40),
+        augment=True,
+    )
+    a, b = plain.load(0, 0), thick.load(0, 0)
+    assert np.array_equal(a.T_cam_from_cloud, b.T_cam_from_cloud)  # the noise moves points, not the pose
+    assert not np.array_equal(a.points[0].numpy(), b.points[0].numpy())

@@ -60,7 +60,13 @@ class TrainConfig:
     augment: bool = True  # rotation / translation / noise of the cloud (GT pose updated)
     aug_rotation_rad: float = 0.1 * math.pi / math.sqrt(3)  # max |angle| per axis, about the centroid
     aug_translation_std: float = 0.1 / math.sqrt(3)  # N(0, std) metres per axis
+    # max |angle| of a heading turn about the cloud frame's y axis (its camera's vertical), about the centroid,
+    # before the small rotation: pi trains a matcher for clouds of unknown heading (0: none, nothing drawn)
+    aug_yaw_rad: float = 0.0
     aug_noise: float = 0.0025  # uniform +-noise (m) per coordinate
+    # Gaussian noise (m) on every raw point before voxelisation, its sigma drawn per cloud in [0, this]: real
+    # fused fragments are thicker than synthetic ones (0: none, nothing drawn)
+    aug_thickness_m: float = 0.0
     photometric: bool = False  # camera effects on the training images (m23d.train.photometric)
     calibration_pairs: int = 200  # training clouds used to calibrate the neighbour limits
     epoch_pairs: int | None = None  # pairs per epoch, drawn at random each epoch (None: the whole split)

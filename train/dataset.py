@@ -5,8 +5,10 @@ Per pair (``PairDataset.load``), with the runtime's own preprocessing
 
 1. read the pair (``m23d_infer.dataset.load_pair``);
 2. augment the cloud (training split only): rotation about its centroid by
-   uniform angles in [-a, a] per axis, translation N(0, s) per axis; the GT
-   pose becomes ``T_cam_from_cloud @ inv(A)`` for the augmentation A;
+   uniform angles in [-a, a] per axis (after an optional heading turn,
+   ``aug_yaw_rad``), translation N(0, s) per axis; the GT pose becomes
+   ``T_cam_from_cloud @ inv(A)`` for the augmentation A; optionally thicken
+   its surface with Gaussian noise (``aug_thickness_m``, :func:`thicken`);
 3. voxelise at the stage-0 voxel, cap to ``points_cap`` points (random subset),
    add uniform +-``aug_noise`` per coordinate (training only);
 4. image -> model input (``prepare_image``, K scaled), depth resized (nearest);
@@ -45,7 +47,7 @@ from m23d_infer.preprocess.image import prepare_image, resize_depth
 from m23d_infer.preprocess.patches import ImagePatches, PointPatches, image_node_valid, image_patches, partition_points
 from m23d_infer.preprocess.pyramid import PointPyramid, build_point_pyramid, voxel_downsample
 
-__all__ = ["TrainSample", "PairDataset", "find_split", "rotation_matrix", "augmentation_transform"]
+__all__ = ["TrainSample", "PairDataset", "find_split", "rotation_matrix", "augmentation_transform", "thicken"]
 
 
 @dataclass
@@ -108,14 +110,27 @@ def rotation_matrix(angles: np.ndarray) -> np.ndarray:
 
 
 def augmentation_transform(cloud: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> np.ndarray:
-    """(4, 4) A with p' = A p: rotation about the cloud's centroid, then a Gaussian translation."""
+    """(4, 4) A with p' = A p: rotation about the cloud's centroid, then a Gaussian translation.
+
+    The rotation is a small one (``aug_rotation_rad`` per axis) after a heading turn about the cloud frame's y axis
+    (``aug_yaw_rad``; drawn last, and only when non-zero, so runs without it draw the same numbers as before).
+    """
     centroid = np.asarray(cloud, np.float64).mean(axis=0)
     R = rotation_matrix(rng.uniform(-cfg.aug_rotation_rad, cfg.aug_rotation_rad, 3))
     t = rng.normal(0.0, cfg.aug_translation_std, 3)
+    if cfg.aug_yaw_rad > 0:
+        R = R @ rotation_matrix(np.array([0.0, rng.uniform(-cfg.aug_yaw_rad, cfg.aug_yaw_rad), 0.0]))
     A = np.eye(4)
     A[:3, :3] = R
     A[:3, 3] = centroid - R @ centroid + t
     return A
+
+
+def thicken(cloud: np.ndarray, max_sigma_m: float, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) cloud plus Gaussian noise per coordinate, its sigma (m) drawn uniformly in [0, ``max_sigma_m``]:
+    the surface thickness of a cloud fused from real depth frames (sensor noise and pose errors)."""
+    sigma = rng.uniform(0.0, max_sigma_m)
+    return cloud + rng.normal(0.0, sigma, cloud.shape)
 
 
 def find_split(data: str | Path, split: str) -> Path | None:
@@ -218,6 +233,8 @@ class PairDataset(torch.utils.data.Dataset):
             A = augmentation_transform(cloud, tcfg, rng)
             cloud = cloud @ A[:3, :3].T + A[:3, 3]
             T = T @ np.linalg.inv(A)
+            if tcfg.aug_thickness_m > 0:
+                cloud = thicken(cloud, tcfg.aug_thickness_m, rng)
         points0 = self._stage0(cloud, rng)
         if self.augment and tcfg.aug_noise > 0:
             points0 = (points0 + rng.uniform(-tcfg.aug_noise, tcfg.aug_noise, points0.shape)).astype(np.float32)

@@ -1,0 +1,56 @@
+"""bench/real_gap.py: the alignment measure reads a cloud's distance from the image's own surface."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from m23d.bench.real_gap import _Thickened, alignment_cm, own_surface, thin
+from m23d.train.toy_data import write_box_room_split
+from m23d_infer.dataset import load_pair
+from m23d_infer.evaluate import checked_entries
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    meta = write_box_room_split(tmp_path_factory.mktemp("gap"), num_train=1, num_val=1, num_points=4000, seed=3)
+    entries, root = checked_entries(meta / "val.pkl", None, 1, None, None)
+    return load_pair(entries[0], root, {})
+
+
+def test_alignment_is_zero_for_the_own_surface_and_follows_a_shift(pair):
+    own = replace(pair, cloud=own_surface(pair).astype(np.float32), T_cam_from_cloud=np.eye(4))
+    assert alignment_cm(own) < 0.05
+    shifted = np.eye(4)
+    shifted[2, 3] = 0.05  # 5 cm along the optical axis: about 5 cm from a surface facing the camera
+    assert 2.0 < alignment_cm(replace(own, T_cam_from_cloud=shifted)) < 5.5
+    assert alignment_cm(pair) < 2.0  # the toy pair's own cloud lies on its surface
+
+
+def test_thickened_registrar_adds_seeded_noise_of_the_asked_sigma():
+    seen = []
+
+    class _Echo:
+        info = None
+
+        def register(self, image, cloud, K, **kwargs):
+            seen.append(np.asarray(cloud, np.float64))
+
+    cloud = np.random.default_rng(0).uniform(0, 3, (5000, 3))
+    thick = _Thickened(_Echo(), 0.02)
+    thick.register(None, cloud, None)
+    thick.register(None, cloud, None)
+    assert np.array_equal(seen[0], seen[1])  # the same cloud gets the same noise
+    assert abs((seen[0] - cloud).std() - 0.02) < 0.001
+
+
+def test_thin_flattens_a_noisy_plane_and_keeps_it_in_place():
+    rng = np.random.default_rng(1)
+    plane = np.column_stack([rng.uniform(0, 1, 4000), rng.uniform(0, 1, 4000), np.zeros(4000)])
+    noisy = plane + np.column_stack([np.zeros((4000, 2)), rng.normal(0, 0.02, 4000)])
+    flat = thin(noisy, 48)
+    assert flat[:, 2].std() < 0.4 * noisy[:, 2].std()  # a 48-point plane fit leaves about sqrt(3/48) of the noise
+    sideways = np.linalg.norm(flat[:, :2] - noisy[:, :2], axis=1)
+    assert abs(flat[:, 2].mean()) < 0.005 and np.median(sideways) < 0.005  # along the normal, where it was

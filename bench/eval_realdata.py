@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from m23d.data.prepare import backproject_image
 from m23d_infer import Registrar
 from m23d_infer.io.readers import read_depth, read_image
-from m23d_infer.metrics import backproject_pixels, pair_metrics
+from m23d_infer.metrics import pair_metrics
 from m23d_infer.preprocess.pyramid import voxel_downsample
 
 TUM = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "tum-frame"
@@ -57,9 +58,7 @@ def main(argv=None) -> None:
         sys.exit(FRAME_MISSING)
     image = read_image(frame / "color.png")
     depth = read_depth(frame / "depth.png", TUM_DEPTH_SCALE)
-    v, u = np.nonzero(depth > 0)
-    pixels = np.stack([u, v], 1).astype(np.float64)
-    cam_points = backproject_pixels(pixels, depth[v, u], K_TUM)
+    cam_points = backproject_image(depth, K_TUM, np.inf)
     registrar = Registrar(args.model)
     cam_points = voxel_downsample(cam_points, registrar.config.points.voxel_size)
     rng = np.random.default_rng(args.seed)

@@ -26,10 +26,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from m23d.bench.eval_realdata import random_transform
+from m23d.data.prepare import backproject_image
 from m23d_infer import Registrar
 from m23d_infer.dataset import load_pair
 from m23d_infer.evaluate import checked_entries, evaluate
-from m23d_infer.metrics import backproject_pixels, pair_metrics
+from m23d_infer.metrics import pair_metrics
 from m23d_infer.preprocess.pyramid import voxel_downsample
 from m23d_infer.tables import text_table
 
@@ -48,9 +49,7 @@ def _pairs(metadata: str, every: int, limit: int | None):
 
 def own_surface(pair) -> np.ndarray:
     """(M, 3) the pair's depth back-projected into its camera frame (m)."""
-    depth = np.nan_to_num(pair.depth, nan=0.0)
-    v, u = np.nonzero(depth > 0)
-    return backproject_pixels(np.stack([u, v], 1).astype(np.float64), depth[v, u], pair.K)
+    return backproject_image(np.nan_to_num(pair.depth, nan=0.0), pair.K, np.inf)
 
 
 def alignment_cm(pair) -> float:

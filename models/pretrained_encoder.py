@@ -11,11 +11,11 @@ pass on it. A small trainable decoder turns its maps at 1/2, 1/4 and 1/8 into th
     coarse = adapter(eighth)                                    (1, coarse_dim, H/8, W/8)
     d4 = smooth4(lateral4(quarter) + up2(reduce4(coarse)))      (1, decoder_dims[0], H/4, W/4)
     d2 = smooth2(lateral2(half) + up2(reduce2(d4)) [+ stem(image)])  (1, decoder_dims[1], H/2, W/2)
+    fine = conv3x3(d2 at the fine stride)                       (1, fine_dim, H/s, W/s)
 
 ``stem`` (``decoder_stem_dim`` > 0): a trainable conv stem on the image at 1/2 whose last 1x1 projection
 starts at zero, so a model without it loads unchanged and starts identical (XFeat's own 1/2 map has only
 8 channels, thin for pixel-precise fine descriptors).
-    fine = conv3x3(d2 at the fine stride)                       (1, fine_dim, H/s, W/s)
 
 Same interface as :class:`m23d.models.image_backbone.ImageBackbone`. The trunk's weights are part of
 the matcher's ``state_dict``, so a checkpoint or an exported ONNX file needs no wheel; only a fresh

@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 
 from m23d_infer.evaluate import evaluate
+from m23d_infer.io.json_values import json_safe
 from m23d_infer.protocols import EvalProtocol
 from m23d_infer.tables import text_table
 
@@ -47,16 +47,6 @@ def _cell(report) -> dict:
         "accepted": sum(bool(p.registrar_success) for p in report.pairs),
         "empty_frustum": sum("view frustum" in p.reason for p in report.pairs),
     }
-
-
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def main(argv=None) -> int:
@@ -127,7 +117,7 @@ def main(argv=None) -> int:
     }
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(_json_safe(result), indent=1, allow_nan=False) + "\n")
+        Path(args.out).write_text(json.dumps(json_safe(result), indent=1, allow_nan=False) + "\n")
         print(f"cells in {args.out}")
     return 0
 

@@ -1,7 +1,7 @@
 """Where do real pairs differ from synthetic ones? Three measurements on a split's pairs.
 
     python bench/real_gap.py align --metadata datasets/real/metadata/val.pkl --every 17
-    python bench/real_gap.py own-depth --metadata datasets/real/metadata/val.pkl --every 15
+    python bench/real_gap.py own-depth --metadata datasets/real/metadata/val.pkl --every 15 [--frame camera]
     python bench/real_gap.py thickness --metadata datasets/synth-v1w/metadata/val.pkl --every 15 --sigmas 0,0.01,0.02
     python bench/real_gap.py thickness --metadata datasets/real/metadata/val_kitchen.pkl --every 2 --sigmas 0 --thin 48
 
@@ -9,8 +9,9 @@
   image's own depth shows: the median distance (cm) from its points in the view to the back-projected depth. A
   cloud fused from several depth frames is as thick as their noise and their pose errors.
 - ``own-depth``: each pair registered twice, with its stored cloud (as ``m23d eval``) and with the image's own depth
-  back-projected (voxelised at the model's voxel, moved by a random rigid transform as in
-  ``bench/eval_realdata.py``): IR / RR / accepted of both. The same image, a cloud that is only its visible surface.
+  back-projected (voxelised at the model's voxel; ``--frame``: moved by a random rigid transform as in
+  ``bench/eval_realdata.py`` (default), in the stored cloud's frame, or in the camera's own): IR / RR / accepted of
+  both. The same image, a cloud that is only its visible surface.
 - ``thickness``: ``m23d eval`` of the pairs with Gaussian noise of each sigma (m) added to every cloud point before
   registration (the ground truth is unchanged): how much surface thickness alone costs. ``--thin K`` then
   voxelises the cloud at ``THIN_VOXEL_M`` and projects every point onto the plane of its K nearest neighbours
@@ -92,6 +93,26 @@ class _Thickened:
         return self.registrar.register(image, c.astype(np.float32), K, **kwargs)
 
 
+#: ``own-depth --frame``: the frames the own-depth cloud can be given in (:func:`own_depth_case`).
+OWN_FRAMES = ("random", "stored", "camera")
+
+
+def own_depth_case(surface: np.ndarray, pair, frame: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(cloud (M, 3) float32, its T_cam_from_cloud (4, 4)) of an own-depth surface (camera frame, m) given in
+    ``frame``: ``random`` moved by a random rigid transform (30 degrees, 0.5 m, as ``bench/eval_realdata.py``),
+    ``stored`` in the pair's stored cloud frame (its ground truth kept), ``camera`` in the camera frame itself."""
+    if frame == "random":
+        T_gt = np.linalg.inv(random_transform(rng, 30.0, 0.5))
+    elif frame == "stored":
+        T_gt = np.asarray(pair.T_cam_from_cloud, np.float64)
+    elif frame == "camera":
+        T_gt = np.eye(4)
+    else:
+        raise ValueError(f"frame must be one of {OWN_FRAMES}, got {frame!r}")
+    T = np.linalg.inv(T_gt)
+    return (surface @ T[:3, :3].T + T[:3, 3]).astype(np.float32), T_gt
+
+
 def _metrics(reg, T_gt, cloud, pair):
     T = reg.T_cam_from_cloud if reg.pose_found else None
     return pair_metrics(reg.pixels, reg.points, T, T_gt, cloud, np.nan_to_num(pair.depth, nan=0.0), pair.K)
@@ -108,6 +129,7 @@ def main(argv=None) -> int:
     p.add_argument("--thin", type=int, default=0, metavar="K", help="thickness: then thin with K neighbours (0: no)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0, help="own-depth: the random rigid transforms")
+    p.add_argument("--frame", choices=OWN_FRAMES, default="random", help="own-depth: the frame of the cloud")
     args = p.parse_args(argv)
     if args.what == "align":
         cm = [alignment_cm(pair) for pair in _pairs(args.metadata, args.every, args.limit)]
@@ -131,10 +153,9 @@ def main(argv=None) -> int:
         reg = registrar.register(pair.image, pair.cloud, pair.K)
         stored.append((_metrics(reg, pair.T_cam_from_cloud, pair.cloud, pair), reg.success))
         surface = voxel_downsample(own_surface(pair), registrar.config.points.voxel_size)
-        T_rand = random_transform(rng, 30.0, 0.5)
-        cloud = (surface @ T_rand[:3, :3].T + T_rand[:3, 3]).astype(np.float32)
+        cloud, T_gt = own_depth_case(surface, pair, args.frame, rng)
         reg = registrar.register(pair.image, cloud, pair.K)
-        own.append((_metrics(reg, np.linalg.inv(T_rand), cloud, pair), reg.success))
+        own.append((_metrics(reg, T_gt, cloud, pair), reg.success))
     rows = [
         [
             name,

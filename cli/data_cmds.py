@@ -18,6 +18,9 @@ data_app = typer.Typer(
 )
 
 
+FUSION_HELP = "How a block's depth frames become one fragment: voxel (centroids; default) or tsdf (one surface)."
+
+
 def _parse_size(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
@@ -90,12 +93,14 @@ def prepare_cmd(
     voxel: Optional[float] = typer.Option(
         None, "--voxel", help="Fragment voxel size (m; default: the matcher's stage-0 voxel).", show_default=False
     ),
+    fusion: Optional[str] = typer.Option(None, "--fusion", help=FUSION_HELP, show_default=False),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Fuse fragments, pick image-fragment pairs by overlap, write 2D3D-MATR metadata per split."""
     from m23d.data.prepare import PrepareConfig, prepare
 
     given = {"frames_per_fragment": frames_per_fragment, "min_overlap": min_overlap, "voxel_size": voxel}
+    given["fusion"] = fusion
     cfg = PrepareConfig(**{k: v for k, v in given.items() if v is not None})
     report = prepare(raw, out, cfg, progress=not quiet)
     typer.echo(report.summary())
@@ -187,6 +192,7 @@ def real(
     no_val_kitchen: bool = typer.Option(
         False, "--no-val-kitchen", help="All of RedKitchen is train (no held-out tail)."
     ),
+    fusion: Optional[str] = typer.Option(None, "--fusion", help=FUSION_HELP, show_default=False),
     drop_raw: bool = typer.Option(False, "--drop-raw", help="Delete OUT/raw (the converted frames) when done."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Rebuild into a folder that holds a build."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
@@ -198,11 +204,30 @@ def real(
         "frames_per_fragment": frames_per_fragment,
         "images_per_fragment": images_per_fragment,
         "max_frames": max_frames,
+        "fusion": fusion,
     }
     cfg = RealDataConfig(val_kitchen=not no_val_kitchen, **{k: v for k, v in given.items() if v is not None})
     info = build_real(shared, out, cfg, progress=not quiet, overwrite=overwrite, keep_raw=not drop_raw)
     pairs = ", ".join(f"{k} {v}" for k, v in info["pairs"].items())
     typer.echo(f"real: pairs {pairs}; {info['seconds']['total']:.0f} s; record in {out / 'metadata' / 'realdata.json'}")
+
+
+@data_app.command("own-depth", short_help="Pair every image of a split with its own depth frame.")
+@user_errors
+def own_depth(
+    root: Path = typer.Argument(..., help="A prepared data root (holding metadata/<split>.pkl)."),
+    split: list[str] = typer.Option(["train"], "--split", help="Split(s) to copy as <split>_own (repeatable)."),
+    raw: Optional[Path] = typer.Option(
+        None, "--raw", help="The 7-Scenes layout the pairs were prepared from (default: ROOT/raw).", show_default=False
+    ),
+) -> None:
+    """Own-depth pairs: every frame of a split's scenes with its own depth as the cloud (metadata/<split>_own.pkl)."""
+    from m23d.data.own_depth import build_own_depth
+    from m23d_infer.dataset import read_metadata
+
+    for name in split:
+        path = build_own_depth(root, name, raw)
+        typer.echo(f"wrote {path}: {len(read_metadata(path))} pairs")
 
 
 @data_app.command("sample", short_help="Render the bundled sample pair.")

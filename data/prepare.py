@@ -21,7 +21,10 @@ block is dropped). A block's frames are back-projected (pixels with
 0 < z <= max_depth), moved into the fragment frame and voxel-downsampled
 (the centroid of each voxel ``floor(p / voxel)``, accumulated frame by frame; the
 same result as the runtime's ``m23d_infer.preprocess.pyramid.voxel_downsample`` on all
-the points, so re-voxelising the fragment at the same voxel leaves it unchanged). **The fragment frame is the camera
+the points, so re-voxelising the fragment at the same voxel leaves it unchanged). With ``fusion="tsdf"`` the frames
+are integrated into a truncated signed distance volume instead (1 cm cells, Open3D) and its zero surface is
+voxel-downsampled the same way: one surface where noisy or slightly misposed frames leave a thick shell of
+centroids, as 3DMatch-style fragments are made. **The fragment frame is the camera
 frame of the block's first frame with a valid pose** (x right, y down, z forward, m).
 
 **Images.** One per block: frame ``b*F + image_offset`` (default F // 2, the
@@ -80,6 +83,16 @@ from m23d_infer.metrics import backproject_pixels
 from m23d_infer.progress import progress_bar
 
 _DEFAULTS = MatcherConfig()
+#: ``PrepareConfig.fusion`` values.
+FUSIONS = ("voxel", "tsdf")
+#: The TSDF's truncation distance in cells (Open3D's default multiplier) ...
+TSDF_TRUNCATION_CELLS = 8.0
+#: ... and its hash map: blocks of TSDF_BLOCK_CELLS^3 cells, room for TSDF_BLOCKS of them to start with.
+TSDF_BLOCK_CELLS = 8
+TSDF_BLOCKS = 20000
+#: A surface cell is kept when at least this many frames saw it (all of them in a shorter block); Open3D's own
+#: default keeps the cells of weight > 3, the same for blocks of 4 frames or more.
+TSDF_MIN_WEIGHT = 4
 _SEQ_RE = re.compile(r"^(?:sequence|seq-?)(\d+)$", re.IGNORECASE)
 _FRAME_RE = re.compile(r"^frame-(\d+)\.pose\.txt$")
 
@@ -97,6 +110,11 @@ class PrepareConfig:
     max_depth: float = _DEFAULTS.patches.max_depth  # m, depth beyond this is ignored (fusion and overlap)
     min_fragment_frames: int = 1  # a block with fewer readable frames gives no fragment
     min_fragment_points: int = 50  # a fragment with fewer points is dropped
+    # how a block's depth frames become one cloud: "voxel" (the centroid of all back-projected points per voxel) or
+    # "tsdf" (a truncated signed distance volume of tsdf_voxel cells, its zero surface then voxelised: one
+    # surface where noisy or misposed frames would leave several, as 3DMatch-style fragments are made)
+    fusion: str = "voxel"
+    tsdf_voxel: float = 0.01  # m, the TSDF cell; its truncation is TSDF_TRUNCATION_CELLS cells
 
     def offset(self) -> int:
         return self.frames_per_fragment // 2 if self.image_offset is None else self.image_offset
@@ -110,6 +128,10 @@ class PrepareConfig:
             raise DataError(f"--min-overlap must be in [0, 1], got {self.min_overlap}")
         if not self.voxel_size > 0 or not self.overlap_radius > 0:
             raise DataError("--voxel and the overlap radius must be > 0")
+        if self.fusion not in FUSIONS:
+            raise DataError(f"--fusion must be one of {', '.join(FUSIONS)}, got {self.fusion!r}")
+        if not self.tsdf_voxel > 0:
+            raise DataError(f"the TSDF voxel must be > 0, got {self.tsdf_voxel}")
 
 
 # --------------------------------------------------------------------------- the raw layout
@@ -242,6 +264,47 @@ def fuse_fragment(
         M = T_frag_from_world @ T
         # M[:3,:3] @ p + t written out: a BLAS (N,3)@(3,3) product is far slower here
         acc.add(pts[:, :1] * M[:3, 0] + pts[:, 1:2] * M[:3, 1] + pts[:, 2:3] * M[:3, 2] + M[:3, 3])
+    return acc.result()
+
+
+def fuse_fragment_tsdf(
+    depths: list[np.ndarray], poses: list[np.ndarray], K: np.ndarray, voxel: float, max_depth: float, tsdf_voxel: float
+) -> np.ndarray:
+    """Fuse depth frames through a truncated signed distance volume (Open3D ``VoxelBlockGrid``) into one cloud.
+
+    Args: as :func:`fuse_fragment`; ``tsdf_voxel`` is the volume's cell (m), its truncation
+    ``TSDF_TRUNCATION_CELLS`` cells. A cell counts when ``TSDF_MIN_WEIGHT`` frames (or all of them) saw it.
+
+    Returns:
+        (N, 3) float32 points in the camera frame of ``poses[0]``: the volume's zero surface, voxel-downsampled
+        at ``voxel`` (so re-voxelising at the same voxel leaves it unchanged, as for :func:`fuse_fragment`).
+    """
+    import open3d as o3d
+    import open3d.core as o3c
+
+    f32 = o3c.float32
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),  # Open3D extracts a surface only from a grid with colour
+        attr_dtypes=(f32, f32, f32),
+        attr_channels=((1), (1), (3)),
+        voxel_size=float(tsdf_voxel),
+        block_resolution=TSDF_BLOCK_CELLS,
+        block_count=TSDF_BLOCKS,
+    )
+    Kt = o3c.Tensor(np.ascontiguousarray(K, np.float64))  # o3c.Tensor reads a numpy buffer without its strides
+    T_frag_from_world = np.linalg.inv(poses[0])
+    for d, T in zip(depths, poses):
+        depth_mm = o3d.t.geometry.Image(
+            o3c.Tensor(np.ascontiguousarray(np.round(np.nan_to_num(d) * 1000.0), np.uint16))
+        )
+        grey = o3d.t.geometry.Image(o3c.Tensor(np.zeros(d.shape + (3,), np.uint8)))
+        extrinsic = o3c.Tensor(np.ascontiguousarray(np.linalg.inv(T_frag_from_world @ T)))  # fragment -> camera
+        blocks = grid.compute_unique_block_coordinates(depth_mm, Kt, extrinsic, 1000.0, float(max_depth))
+        grid.integrate(blocks, depth_mm, grey, Kt, Kt, extrinsic, 1000.0, float(max_depth), TSDF_TRUNCATION_CELLS)
+    weight = min(TSDF_MIN_WEIGHT, len(depths)) - 0.5  # Open3D keeps the weights above the threshold
+    pts = grid.extract_point_cloud(weight_threshold=weight).point.positions.numpy().astype(np.float64)
+    acc = VoxelAccumulator(voxel)
+    acc.add(pts)
     return acc.result()
 
 
@@ -478,7 +541,10 @@ def prepare(
                         if fr - b * F in offsets:
                             images[fr] = (fr, T, backproject_image(d, sc.K, cfg.max_depth, cfg.overlap_pixel_stride))
                     if len(depths) >= cfg.min_fragment_frames:
-                        pts = fuse_fragment(depths, poses, sc.K, cfg.voxel_size, cfg.max_depth)
+                        if cfg.fusion == "tsdf":
+                            pts = fuse_fragment_tsdf(depths, poses, sc.K, cfg.voxel_size, cfg.max_depth, cfg.tsdf_voxel)
+                        else:
+                            pts = fuse_fragment(depths, poses, sc.K, cfg.voxel_size, cfg.max_depth)
                         if len(pts) >= cfg.min_fragment_points:
                             fragments[b] = (pts, FragmentIndex(pts, cfg.overlap_radius), poses[0])
                         else:

@@ -65,7 +65,9 @@ PNGs are millimetres (uint16, 0 = none), the depth scale of the metadata format.
 **Pairs.** ``m23d.data.prepare`` with ``PrepareConfig(frames_per_fragment=25, min_overlap=0.3)`` (overlap
 as synth-v1, the default 2.5 cm fragment voxel) and ``images_per_fragment`` (5) images per block at evenly
 spaced offsets (2, 7, 12, 17, 22), each paired with every fragment of its sequence whose overlap is >= 0.3.
-Images stay at their native 640x480; training resizes them to the config's input size.
+Images stay at their native 640x480; training resizes them to the config's input size. ``fusion="tsdf"``
+(``m23d data real --fusion tsdf``) fuses the fragments through a TSDF volume instead of voxel centroids
+(``m23d.data.prepare``): thinner real fragments, made the way 3DMatch-style 7-Scenes fragments are.
 
 Bad input raises :class:`DataError` naming the missing or malformed file, before any frame of that set is
 written (and before the metadata, which prepare writes last).
@@ -141,13 +143,16 @@ class RealDataConfig:
     max_gt_gap: float = 0.05  # s, the bracketing motion-capture samples of an interpolated pose
     tum_depth_delay: float = 0.02  # s, TUM fr1 depth timestamps lag the depth's capture (measured; docstring)
     warp_depth: bool = True  # warp TUM depth to the colour timestamp
+    fusion: str = "voxel"  # how fragments are fused (PrepareConfig.fusion: "voxel" or "tsdf")
 
     def offsets(self) -> list[int]:
         F, n = self.frames_per_fragment, self.images_per_fragment
         return sorted({min(F - 1, int((k + 0.5) * F / n)) for k in range(n)})
 
     def prepare_config(self) -> PrepareConfig:
-        return PrepareConfig(frames_per_fragment=self.frames_per_fragment, min_overlap=self.min_overlap)
+        return PrepareConfig(
+            frames_per_fragment=self.frames_per_fragment, min_overlap=self.min_overlap, fusion=self.fusion
+        )
 
     def check(self) -> None:
         if self.frames_per_fragment < 1:

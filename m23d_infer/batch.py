@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import resource
 import socket
@@ -41,6 +40,7 @@ import numpy as np
 
 from m23d_infer import errors as _errors
 from m23d_infer.errors import DataError, InputFileError, M23DError
+from m23d_infer.io.json_values import json_safe
 
 __all__ = [
     "BatchItem",
@@ -335,7 +335,7 @@ class JsonlWriter:
             ) from None
 
     def write(self, record: dict) -> None:
-        data = memoryview((json.dumps(_json_safe(record), allow_nan=False) + "\n").encode())
+        data = memoryview((json.dumps(json_safe(record), allow_nan=False) + "\n").encode())
         while data:
             data = data[self._f.write(data) :]
 
@@ -352,22 +352,6 @@ class JsonlWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def error_record(item_id: str, exc: BaseException) -> dict:

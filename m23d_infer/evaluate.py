@@ -49,6 +49,7 @@ from m23d_infer.dataset import (
 )
 from m23d_infer.errors import DataError, M23DError
 from m23d_infer.graph import ModelInfo
+from m23d_infer.io.json_values import json_safe
 from m23d_infer.metrics import MetricConfig, PairMetrics, SummaryRow, aggregate, pair_metrics
 from m23d_infer.progress import progress_bar
 from m23d_infer.protocols import EvalProtocol
@@ -145,7 +146,7 @@ class EvalReport:
 
     def write_json(self, path: str | os.PathLike, pairs: bool = True) -> None:
         """Write :meth:`to_dict` (``pairs=False``: :meth:`summary_dict`) as JSON (NaN/inf become null), atomically."""
-        text = json.dumps(_json_safe(self.to_dict() if pairs else self.summary_dict()), indent=1, allow_nan=False)
+        text = json.dumps(json_safe(self.to_dict() if pairs else self.summary_dict()), indent=1, allow_nan=False)
         atomic_write_bytes(path, (text + "\n").encode())
 
 
@@ -182,20 +183,6 @@ def model_record(registrar: Any) -> dict[str, Any]:
 def protocol_key(pair) -> str:
     """The name that seeds a pair's protocol draws: its scene, image and cloud files."""
     return f"{pair.scene_name}|{pair.image_file}|{pair.cloud_file}"
-
-
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def checked_entries(

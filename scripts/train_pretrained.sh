@@ -17,11 +17,16 @@
 #      fewer guesses
 #   8. the thick-cloud run (STAGE=thick): lite-m23d-720's weights on synth-v1w with Gaussian noise of up to 2 cm on
 #      every training cloud (aug_thickness_m): real fused fragments are thicker than synthetic ones
-# Usage: bash scripts/train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick [MINUTES]   (after scripts/setup.sh)
-# Environment: CMP_STEPS (600), REAL_REPEAT (8), ENCODER (xfeat; the main run's), MAIN_STEPS (80000)
+#   9. the own-depth run (STAGE=own): lite-m23d-720's weights on synth-v1w + RedKitchen's fragments + RedKitchen's
+#      images paired with their own depth frames (m23d data own-depth): real images against clouds that are
+#      exactly their surface
+#  10. the own-depth run with the image backbone frozen (STAGE=own-frozen; freeze_image_backbone): only the
+#      geometry side and the matching layers adapt to the real frames
+# Usage: bash scripts/train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen [MINUTES]   (after scripts/setup.sh)
+# Environment: CMP_STEPS (600), REAL_REPEAT (8), OWN_REPEAT (8; the own-depth run), ENCODER (xfeat; the main run's), MAIN_STEPS (80000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-stage=${1:?usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick [MINUTES]}
+stage=${1:?usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen [MINUTES]}
 minutes=${2:-100}
 cmp_steps=${CMP_STEPS:-600}
 real_repeat=${REAL_REPEAT:-8}
@@ -96,6 +101,15 @@ elif [ "$stage" = thick ]; then
   start=(--resume "$run")
   [ -f "$run/last.pt" ] || start=(--init-from "$init" --lr 5e-5 --set aug_thickness_m=0.02)
   train_for lite "$run" datasets/synth-v1w/metadata "${start[@]}"
+elif [ "$stage" = own ] || [ "$stage" = own-frozen ]; then
+  run=runs/lite-$stage own=datasets/real/metadata-own ownmix=datasets/mix-v1w-real-own
+  freeze=(); [ "$stage" = own ] || freeze=(--set freeze_image_backbone=true)
+  [ -f "$own/train.pkl" ] || m23d data own-depth datasets/real --split train --split val_kitchen --split val
+  [ -f "$ownmix/metadata/train.pkl" ] || m23d data mix "$ownmix" --source synth=datasets/synth-v1w \
+    --source "real=datasets/real:$real_repeat" --source "own=$own:${OWN_REPEAT:-8}"
+  start=(--resume "$run")
+  [ -f "$run/last.pt" ] || start=(--init-from "$init" --lr 5e-5 "${freeze[@]}")
+  train_for lite "$run" "$ownmix/metadata" "${start[@]}"
 else
-  echo "usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick [MINUTES]" >&2; exit 2
+  echo "usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen [MINUTES]" >&2; exit 2
 fi

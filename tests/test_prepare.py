@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from m23d.data.prepare import FragmentIndex, PrepareConfig, VoxelAccumulator, compute_overlap, fuse_fragment, prepare
+from m23d.data.prepare import (
+    FragmentIndex,
+    PrepareConfig,
+    VoxelAccumulator,
+    compute_overlap,
+    fuse_fragment,
+    fuse_fragment_tsdf,
+    prepare,
+)
 from m23d.data.synth.camera import backproject_depth, intrinsics_for_size
 from m23d_infer.dataset import load_pair, read_metadata
 from m23d_infer.errors import DataError
@@ -142,6 +150,11 @@ def test_cli_prepare_bad_input_exit_code_2(tmp_path):
     res = CliRunner().invoke(data_app, ["prepare", str(tmp_path), str(tmp_path / "out"), "--quiet"])
     assert res.exit_code == 2
     assert "frame-000000.pose.txt" in res.output and "Traceback" not in res.output
+    _plane_scene(tmp_path / "raw", shift=0.1)
+    res = CliRunner().invoke(data_app, ["prepare", str(tmp_path / "raw"), str(tmp_path / "o2"), "--fusion", "mesh"])
+    assert res.exit_code == 2 and "--fusion must be one of voxel, tsdf" in res.output
+    res = CliRunner().invoke(data_app, ["real", str(tmp_path / "o3"), "--shared", str(tmp_path), "--fusion", "mesh"])
+    assert res.exit_code == 2 and "--fusion must be one of voxel, tsdf" in res.output
 
 
 def test_tiny_benchmark_recipe_builds_all_splits(tmp_path):
@@ -159,3 +172,26 @@ def test_tiny_benchmark_recipe_builds_all_splits(tmp_path):
         assert {r["scene_name"].split("-")[0] for r in rows} == {split}
     with pytest.raises(DataError, match="already holds a build"):
         build_benchmark(tmp_path / "b", recipe, progress=False)
+
+
+def test_tsdf_fusion_gives_one_surface_where_voxel_fusion_keeps_two():
+    # two views of a wall at z = 2.004 (off the TSDF's cell planes, where an exact zero has no sign change), the
+    # second one's depth 3 cm too far (sensor bias or a pose error)
+    depth = np.full((H, W), 2.004)
+    poses = [np.eye(4), _translation(0.05)]
+    voxel = fuse_fragment([depth, depth + 0.03], poses, K, 0.01, 6.0)
+    tsdf = fuse_fragment_tsdf([depth, depth + 0.03], poses, K, 0.01, 6.0, 0.01)
+    assert np.ptp(voxel[:, 2]) > 0.025  # both shells kept
+    assert np.ptp(tsdf[:, 2]) < 0.02 and abs(np.median(tsdf[:, 2]) - 2.019) < 0.01  # one surface between them
+    # in the first camera's frame: where both cameras see the wall (the second is 5 cm to its right, x right)
+    half = (W - 1) / 2 / K[0, 0] * 2.0
+    assert -half <= tsdf[:, 0].min() and tsdf[:, 0].max() <= half + 0.05 and np.ptp(tsdf[:, 0]) > half
+    # re-voxelising at the fragment voxel changes nothing, as for the voxel fusion
+    np.testing.assert_allclose(voxel_downsample(tsdf, 0.01), tsdf, atol=1e-6)
+
+
+def test_fusion_is_checked():
+    with pytest.raises(DataError, match="--fusion must be one of voxel, tsdf"):
+        PrepareConfig(fusion="mesh").check()
+    with pytest.raises(DataError, match="TSDF voxel"):
+        PrepareConfig(fusion="tsdf", tsdf_voxel=0.0).check()

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from m23d.bench.real_gap import _Thickened, alignment_cm, own_surface, thin
+from m23d.bench.real_gap import _Thickened, alignment_cm, own_depth_case, own_surface, thin
 from m23d.train.toy_data import write_box_room_split
 from m23d_infer.dataset import load_pair
 from m23d_infer.evaluate import checked_entries
@@ -54,3 +54,18 @@ def test_thin_flattens_a_noisy_plane_and_keeps_it_in_place():
     assert flat[:, 2].std() < 0.4 * noisy[:, 2].std()  # a 48-point plane fit leaves about sqrt(3/48) of the noise
     sideways = np.linalg.norm(flat[:, :2] - noisy[:, :2], axis=1)
     assert abs(flat[:, 2].mean()) < 0.005 and np.median(sideways) < 0.005  # along the normal, where it was
+
+
+@pytest.mark.parametrize("frame", ["random", "stored", "camera"])
+def test_own_depth_case_gives_the_surface_back_under_its_ground_truth(pair, frame):
+    surface = own_surface(pair)[::50]
+    cloud, T_gt = own_depth_case(surface, pair, frame, np.random.default_rng(0))
+    np.testing.assert_allclose(cloud @ T_gt[:3, :3].T + T_gt[:3, 3], surface, atol=1e-4)
+    if frame == "camera":
+        assert np.array_equal(T_gt, np.eye(4))
+    elif frame == "stored":
+        assert np.array_equal(T_gt, pair.T_cam_from_cloud)
+    else:
+        assert not np.allclose(T_gt, np.eye(4))
+    with pytest.raises(ValueError, match="frame must be one of"):
+        own_depth_case(surface, pair, "world", np.random.default_rng(0))

@@ -481,3 +481,17 @@ def test_lean_copy_drops_only_adams_moments_and_resumes(toy, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error: ") for line in err)
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_frozen_image_backbone_keeps_its_weights_and_the_rest_trains(toy, tmp_path):
+    from m23d.models import load_checkpoint
+
+    cfg = TrainConfig(epochs=2, mask_strategy="none", freeze_image_backbone=True, checkpoint_every=1, **FAST)
+    train(toy, tmp_path / "run", config="tiny", train_cfg=cfg.replace(max_steps=1))
+    first = load_checkpoint(tmp_path / "run" / "last.pt").matcher.state_dict()
+    train(toy, tmp_path / "run", config="tiny", train_cfg=cfg.replace(max_steps=3), resume=tmp_path / "run")
+    later = load_checkpoint(tmp_path / "run" / "last.pt").matcher.state_dict()
+    image = [k for k in first if k.startswith("image_backbone.")]
+    rest = [k for k in first if not k.startswith("image_backbone.") and first[k].is_floating_point()]
+    assert image and all(torch.equal(first[k], later[k]) for k in image)
+    assert any(not torch.equal(first[k], later[k]) for k in rest)

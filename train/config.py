@@ -68,6 +68,9 @@ class TrainConfig:
     # fused fragments are thicker than synthetic ones (0: none, nothing drawn)
     aug_thickness_m: float = 0.0
     photometric: bool = False  # camera effects on the training images (m23d.train.photometric)
+    # keep the whole image backbone (encoder and fine decoder) at its starting weights: no gradient, no backward
+    # through it; what trains is the rest (image pyramid, point side, transformer, heads, MAEs, policy)
+    freeze_image_backbone: bool = False
     calibration_pairs: int = 200  # training clouds used to calibrate the neighbour limits
     epoch_pairs: int | None = None  # pairs per epoch, drawn at random each epoch (None: the whole split)
     max_val_pairs: int | None = None  # cap the per-epoch validation, evenly spaced over the split (None: whole split)

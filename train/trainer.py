@@ -60,6 +60,7 @@ __all__ = [
     "train",
     "TrainResult",
     "validate",
+    "freeze_image_backbone",
     "make_optimizer",
     "resolve_device",
     "resumed_train_config",
@@ -154,6 +155,15 @@ def _epoch_samples(ds: PairDataset, indices: np.ndarray, epoch: int, num_workers
         prefetch_factor=2,
     )
     return iter(loader)
+
+
+def freeze_image_backbone(matcher: torch.nn.Module) -> int:
+    """Stop the gradient of every parameter of ``matcher.image_backbone`` (``TrainConfig.freeze_image_backbone``);
+    returns how many parameters that is. Adam skips parameters without a gradient, so they keep their values."""
+    params = list(matcher.image_backbone.parameters())
+    for p in params:
+        p.requires_grad_(False)
+    return sum(p.numel() for p in params)
 
 
 def make_optimizer(model: torch.nn.Module, tcfg: TrainConfig) -> torch.optim.Adam:
@@ -567,6 +577,8 @@ def train(
     model = M23DTrainModel(matcher, cfg, tcfg).to(device)
     if init is not None:
         say(_load_training_heads(model, init, init_from))
+    if tcfg.freeze_image_backbone:
+        say(f"image backbone frozen ({freeze_image_backbone(model.matcher):,} parameters)")
     model.train()
     opt = make_optimizer(model, tcfg)
     sched = make_scheduler(opt, tcfg)

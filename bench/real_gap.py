@@ -33,6 +33,7 @@ from m23d_infer.dataset import load_pair
 from m23d_infer.evaluate import checked_entries, evaluate
 from m23d_infer.metrics import pair_metrics
 from m23d_infer.preprocess.pyramid import voxel_downsample
+from m23d_infer.prior import from_frame, to_frame
 from m23d_infer.tables import text_table
 
 #: ``align`` measures every k-th cloud point in the view (against every depth pixel).
@@ -55,8 +56,7 @@ def own_surface(pair) -> np.ndarray:
 
 def alignment_cm(pair) -> float:
     """Median distance (cm) from the stored cloud's points in the view (under the ground truth) to the own depth."""
-    T = np.asarray(pair.T_cam_from_cloud, np.float64)
-    cam = np.asarray(pair.cloud, np.float64) @ T[:3, :3].T + T[:3, 3]
+    cam = to_frame(np.asarray(pair.T_cam_from_cloud, np.float64), pair.cloud)
     cam = cam[cam[:, 2] > 0.1]
     uv = cam @ np.asarray(pair.K, np.float64).T
     uv = uv[:, :2] / uv[:, 2:]
@@ -109,8 +109,7 @@ def own_depth_case(surface: np.ndarray, pair, frame: str, rng: np.random.Generat
         T_gt = np.eye(4)
     else:
         raise ValueError(f"frame must be one of {OWN_FRAMES}, got {frame!r}")
-    T = np.linalg.inv(T_gt)
-    return (surface @ T[:3, :3].T + T[:3, 3]).astype(np.float32), T_gt
+    return from_frame(T_gt, surface).astype(np.float32), T_gt
 
 
 def _metrics(reg, T_gt, cloud, pair):

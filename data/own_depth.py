@@ -18,17 +18,17 @@ them in.
 
 from __future__ import annotations
 
-import io
 import os
 from pathlib import Path
 
 import numpy as np
 
 from m23d.data.prepare import PrepareConfig, backproject_image
-from m23d_infer.dataset import DEPTH_SCALE, INTRINSICS_FILE, atomic_write_bytes, read_metadata, write_metadata
+from m23d_infer.dataset import DEPTH_SCALE, INTRINSICS_FILE, atomic_save_npy, read_metadata, write_metadata
 from m23d_infer.errors import DataError
 from m23d_infer.io.readers import read_depth, read_intrinsics
 from m23d_infer.preprocess.pyramid import voxel_downsample
+from m23d_infer.prior import from_frame
 
 #: The own-depth copy of split S is written as metadata/S + OWN_SUFFIX + .pkl ...
 OWN_SUFFIX = "_own"
@@ -44,8 +44,7 @@ def own_depth_cloud(depth_m: np.ndarray, K: np.ndarray, T_cam_from_cloud: np.nda
     """(N, 3) float32 cloud-frame points (m) of a depth image (H, W, metres, 0 = none) with intrinsics K (3, 3):
     back-projected into the camera, voxelised at ``cfg.voxel_size``, moved by ``T_cam_from_cloud``'s inverse."""
     cam = voxel_downsample(backproject_image(np.nan_to_num(depth_m, nan=0.0), K, cfg.max_depth), cfg.voxel_size)
-    T = np.linalg.inv(np.asarray(T_cam_from_cloud, np.float64))
-    return (cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+    return from_frame(np.asarray(T_cam_from_cloud, np.float64), cam).astype(np.float32)
 
 
 def _frames(seq: Path) -> list[tuple[int, Path, Path, Path]]:
@@ -90,7 +89,7 @@ def build_own_depth(
                 if len(cloud) < MIN_OWN_POINTS:
                     continue
                 cloud_file = seq / f"own-frame-{number:06d}.npy"
-                atomic_write_bytes(cloud_file, _npy_bytes(cloud))
+                atomic_save_npy(cloud_file, cloud)
                 last = frames[min(ref + cfg.frames_per_fragment, len(frames)) - 1][0]
                 out.append(
                     {
@@ -115,9 +114,3 @@ def build_own_depth(
         link.unlink()
     link.symlink_to(Path("..") / "metadata" / dst.name)  # resolves into metadata/: the paths' root stays ROOT
     return dst
-
-
-def _npy_bytes(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, a)
-    return buf.getvalue()

@@ -24,14 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-#: name -> overrides of the baseline (MatcherGraph's options: ORT_ENABLE_ALL, arena off, spinning on,
+#: name -> overrides of the baseline (MatcherGraph's options: ORT_ENABLE_ALL, arena on, spinning on,
 #: ``--threads`` intra-op threads, 1 inter-op thread, sequential execution).
 VARIANTS = {
     "baseline": {},
     "level disable": {"level": "disable"},
     "level basic": {"level": "basic"},
     "level extended": {"level": "extended"},
-    "arena on": {"arena": True},
+    "arena off": {"arena": False},
     "spin off": {"spin": False},
     "1 intra-op thread": {"threads": 1},
     "denormal as zero": {"config": {"session.set_denormal_as_zero": "1"}},
@@ -41,9 +41,11 @@ VARIANTS = {
 
 
 def session_options(
-    threads: int, level: str = "all", arena: bool = False, spin: bool = True, config=None, parallel: bool = False
+    threads: int, level: str = "all", arena: bool | None = None, spin: bool = True, config=None, parallel: bool = False
 ):
     import onnxruntime as ort
+
+    from m23d_infer import graph
 
     o = ort.SessionOptions()
     o.graph_optimization_level = {
@@ -52,7 +54,7 @@ def session_options(
         "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
         "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
     }[level]
-    o.enable_cpu_mem_arena = arena
+    o.enable_cpu_mem_arena = graph.MEMORY_ARENA if arena is None else arena
     o.log_severity_level = 3
     o.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     o.intra_op_num_threads = int(threads)

@@ -5,8 +5,9 @@
 
 Every model is evaluated (``m23d_infer.evaluate.evaluate``, one thread, the acceptance rule the model carries) on
 the same even subsamples (``SUBSETS``; ``--subset NAME=METADATA:EVERY`` replaces them): synth-v1 test, RedKitchen's
-held-out views with their fragments and with their own depth (``m23d data own-depth``), and TUM fr1/rpy (the real
-val split, a room never trained on) with both. A subset whose metadata is missing is skipped with a note. The table
+held-out views with their fragments, their TSDF fragments (``m23d data real --fusion tsdf``) and their own depth
+(``m23d data own-depth``), and TUM fr1/rpy (the real val split, a room never trained on) with the same three. A
+subset whose metadata is missing is skipped with a note. The table
 gives IR / FMR / RR in % (mean over scenes) and accepted (wrong) poses; the JSON each subset's summary.
 """
 
@@ -45,8 +46,10 @@ SUBSETS = (
     Subset("synth-v1 test", "datasets/synth-v1w/metadata/test.pkl", 10),
     Subset("val_kitchen", "datasets/real/metadata/val_kitchen.pkl", 2),
     Subset("val_kitchen own depth", "datasets/real/metadata/val_kitchen_own.pkl", 2),
+    Subset("val_kitchen TSDF", "datasets/real-tsdf/metadata/val_kitchen.pkl", 2),
     Subset("TUM val", "datasets/real/metadata/val.pkl", 10),
     Subset("TUM val own depth", "datasets/real/metadata/val_own.pkl", 6),
+    Subset("TUM val TSDF", "datasets/real-tsdf/metadata/val.pkl", 10),
 )
 
 

@@ -200,6 +200,7 @@ def worker_real(
     warmup: int,
     spin: bool = True,
     compare_reference: bool = False,
+    arena: bool = True,
 ) -> dict:
     """Stage timings of Registrar.register on one real input (no torch in this process), its outcome and peak
     RSS; with ``compare_reference`` the reference postprocess too (refinement: ``refine._refine_pose_reference``;
@@ -211,6 +212,7 @@ def worker_real(
     from m23d_infer.postprocess import matching, refine
 
     graph.ALLOW_SPINNING = bool(spin)
+    graph.MEMORY_ARENA = bool(arena)
     data = np.load(inputs)
     image, cloud, K, T_gt = data["image"], data["cloud"], data["K"], data["T_gt"]
     reg = Registrar(model, num_threads=threads)
@@ -511,16 +513,18 @@ def run_real(args) -> dict:
     inputs = cache / "real_inputs.npz"
     desc = make_real_inputs(inputs, args.image, args.cloud, args.intrinsics, args.frame, args.real_points)
     cases = []
-    for t, spin in [(t, spin == "on") for t in args.threads for spin in args.spin]:
+    grid = [(t, s == "on", a == "on") for t in args.threads for s in args.spin for a in args.arena]
+    for t, spin, arena in grid:
         print(
             f"[bench] real {desc['name']} {desc['image_hw'][0]}x{desc['image_hw'][1]} {desc['cloud_points']} pts "
-            f"{t} thr spin {spin} ...",
+            f"{t} thr spin {spin} arena {arena} ...",
             file=sys.stderr,
             flush=True,
         )
         case = {
             "threads": t,
             "spin": spin,
+            "arena": arena,
             "runtime": _run_worker(
                 "real",
                 t,
@@ -530,6 +534,7 @@ def run_real(args) -> dict:
                 warmup=args.warmup,
                 spin=spin,
                 compare_reference=args.compare_reference,
+                arena=arena,
             ),
         }
         cases.append(case)
@@ -539,7 +544,7 @@ def run_real(args) -> dict:
 def format_real_table(results: dict) -> str:
     real = results["real"]
     ms = lambda s: f"{1000 * s['median']:.0f}"  # noqa: E731
-    head = ["refine", "thr", *STAGES, "outside%", "ok", "inliers", "RRE deg", "RTE m", "RSS MiB"]
+    head = ["refine", "thr", "arena", *STAGES, "outside%", "ok", "inliers", "RRE deg", "RTE m", "RSS MiB"]
     rows = []
     for c in real["cases"]:
         rt = c["runtime"]
@@ -549,6 +554,7 @@ def format_real_table(results: dict) -> str:
                 [
                     variant,
                     str(c["threads"]),
+                    "on" if c.get("arena", True) else "off",
                     *[ms(st[s]) for s in STAGES],
                     f"{100 * outside:.0f}",
                     "yes" if rt["success"] else "no",
@@ -618,6 +624,13 @@ def main(argv=None) -> None:
         choices=["off", "on"],
         default=["on"],
         help="ONNX Runtime intra-op thread spinning (m23d_infer.graph.ALLOW_SPINNING); both to compare",
+    )
+    p.add_argument(
+        "--arena",
+        nargs="+",
+        choices=["off", "on"],
+        default=["on"],
+        help="real mode: ONNX Runtime's CPU memory arena (m23d_infer.graph.MEMORY_ARENA); both to compare",
     )
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)

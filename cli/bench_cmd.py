@@ -37,6 +37,9 @@ def bench(
     threads: List[int] = typer.Option([1, 2], "--threads", help="Thread counts."),
     runs: int = typer.Option(10, "--runs", help="Timed runs per case (after warm-up)."),
     spin: List[Spin] = typer.Option([Spin.on], "--spin", help="ONNX Runtime thread spinning (both: compare)."),
+    arena: List[Spin] = typer.Option(
+        [Spin.on], "--arena", help="Real mode: ONNX Runtime's CPU memory arena (both: compare)."
+    ),
     model: Optional[Path] = typer.Option(None, "--model", help="Benchmark this ONNX model instead."),
     no_eager: bool = typer.Option(False, "--no-eager", help="Skip the PyTorch eager comparison."),
     out: Path = typer.Option(Path("bench_results.json"), "--out", help="JSON results."),
@@ -63,6 +66,8 @@ def bench(
         str(out),
         "--spin",
         *map(value, spin),
+        "--arena",
+        *map(value, arena),
     ]
     for flag, path in (("--image", image), ("--cloud", cloud), ("--intrinsics", intrinsics), ("--frame", frame)):
         if path is not None:

@@ -55,7 +55,7 @@ class BenchMode(str, Enum):
 
 
 class Spin(str, Enum):
-    """ONNX Runtime intra-op thread spinning in ``m23d bench``."""
+    """An ONNX Runtime switch in ``m23d bench`` (thread spinning, the memory arena)."""
 
     off = "off"
     on = "on"

@@ -131,6 +131,10 @@ class MatchingConfig:
     refine_min_radius_px: float = 3.0
     refine_shrink: float = 0.25  # 12 -> 3 px in two rounds (bench/results/refine_schedule.json)
     refine_inlier_factor: float = 0.7
+    # At most refine_max_points visible points are re-matched per round, evenly spaced (0: all). 1,500 halves the
+    # bundled model's refinement on the real TUM frame (3,676 visible) at the same val RR, but lost the frame's one
+    # right pose (bench/results/refine_budget.json), so it is off.
+    refine_max_points: int = 0
     # Acceptance rule (see Registration.success), from bench/calibrate_acceptance.py on synth-v1 val
     # (every 6th pair) with the 12k-step `lite` srlm model: mismatched pairs (image of one scene, cloud
     # of another) reached inlier ratios up to 0.267 and 48 inliers, so the ratio bound is 0.3 (0 % of
@@ -175,6 +179,7 @@ _MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "refine_min_radius_px": (0.0, float("inf"), False, False),
     "refine_shrink": (0.0, 1.0, False, False),
     "refine_inlier_factor": (0.0, float("inf"), False, False),
+    "refine_max_points": (0, float("inf"), True, False),  # 0 = all
     "min_inliers": (0, float("inf"), True, False),
     "min_inlier_ratio": (0.0, 1.0, True, True),
     "min_inlier_coverage": (0.0, 1.0, True, True),

@@ -86,6 +86,15 @@ def available_providers(requested: Sequence[str] | None = None) -> list[str]:
 #: speed up the neighbour search that follows (82 vs 81 ms).
 ALLOW_SPINNING = True
 
+#: ONNX Runtime's CPU memory arena (on). Without it every intermediate tensor is a fresh allocation, and the
+#: large ones (the KPConv influence tensors, ~13 MB each at stage 0) are fresh pages that fault on first touch:
+#: on the real TUM frame (4,584 stage-0 points) the bundled model's graph took 155 ms with the arena off and
+#: 122 ms with it on (1 thread; 105 / 76 ms on 2), for 25-40 MiB more resident memory. The arena keeps its
+#: peak between calls: after calls on 16-24k-point clouds (``bench/bench_memory.py --points 20000``) the
+#: process holds 973 MiB instead of 556 MiB (``Registrar(max_points=...)`` bounds it). ``memory_arena=False``
+#: (or this flag) gives memory back after every call instead.
+MEMORY_ARENA = True
+
 
 class MatcherGraph:
     """An ONNX Runtime session over an exported m23d matcher.
@@ -99,6 +108,7 @@ class MatcherGraph:
         providers: Sequence[str] | None = None,
         num_threads: int | None = None,
         allow_spinning: bool | None = None,
+        memory_arena: bool | None = None,
     ):
         import onnxruntime as ort
 
@@ -109,9 +119,7 @@ class MatcherGraph:
             raise InputFileError(f"model file {path} does not exist")
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        # The arena keeps peak buffers alive between calls; without it memory returns to the OS
-        # (a prototype matcher's attention over 4,800 tokens peaked at 3.9 GB with the arena; without it, half).
-        options.enable_cpu_mem_arena = False
+        options.enable_cpu_mem_arena = MEMORY_ARENA if memory_arena is None else bool(memory_arena)
         options.log_severity_level = 3
         # Spinning intra-op threads busy-wait between kernels (and briefly after a run); see ALLOW_SPINNING.
         spin = ALLOW_SPINNING if allow_spinning is None else bool(allow_spinning)

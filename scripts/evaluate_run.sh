@@ -12,7 +12,8 @@
 #   6. the generalisation check on DATA and on each EXTRA_DATA                    -> RECORDS/generalisation-S[-NAME].{json,txt}
 # Usage: bash scripts/evaluate_run.sh CHECKPOINT RECORDS DATA [EXTRA_DATA ...]   (DATA: a metadata folder)
 # Environment: MODELS (default: eval-S beside the checkpoint), CAL_EVERY (3), EVAL_EVERY (1), GEN_PAIRS (60),
-#   REAL_VAL (none), REAL_EVERY (3). The calibrated rule is also stored in CHECKPOINT (--write-checkpoint), so a
+#   REAL_VAL (none), REAL_EVERY (3), EXPORT_SET (none: runtime matching settings for the export, e.g.
+#   "refine_shrink=0.25", as `m23d export --set`). The calibrated rule is also stored in CHECKPOINT (--write-checkpoint), so a
 #   later `m23d export CHECKPOINT` reproduces the calibrated model.
 # About 15 min on the 2-core CPU for `lite` (2026-12-14: calibration ~7, the two evaluations ~6, the rest ~2).
 set -euo pipefail
@@ -38,7 +39,9 @@ models=${MODELS:-$(dirname "$ckpt")/eval-$S}
 mkdir -p "$records" "$models"
 echo "evaluating $ckpt at $S steps into $records (models in $models)"
 
-m23d export "$ckpt" -o "$models/m23d-$S-exported.onnx"
+export_set=()
+for setting in ${EXPORT_SET:-}; do export_set+=(--set "$setting"); done
+m23d export "$ckpt" -o "$models/m23d-$S-exported.onnx" "${export_set[@]}"
 echo "calibrating the acceptance rule (every $cal_every pairs) ..."
 calibration="$records/calibrate_acceptance-$S-every$cal_every.txt"
 status=0

@@ -22,11 +22,14 @@
 #      exactly their surface
 #  10. the own-depth run with the image backbone frozen (STAGE=own-frozen; freeze_image_backbone): only the
 #      geometry side and the matching layers adapt to the real frames
-# Usage: bash scripts/train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen [MINUTES]   (after scripts/setup.sh)
+#  11. the TSDF-fragment run (STAGE=tsdf): the own-depth run's weights (runs/lite-own) on synth-v1w + RedKitchen's
+#      fragments fused by TSDF (m23d data real --fusion tsdf: thinner, closer to the image's surface) + the
+#      own-depth pairs: can the training room's fused fragments be learned once they are thin
+# Usage: bash scripts/train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen|tsdf [MINUTES]   (after scripts/setup.sh)
 # Environment: CMP_STEPS (600), REAL_REPEAT (8), OWN_REPEAT (8; the own-depth run), ENCODER (xfeat; the main run's), MAIN_STEPS (80000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-stage=${1:?usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen [MINUTES]}
+stage=${1:?usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen|tsdf [MINUTES]}
 minutes=${2:-100}
 cmp_steps=${CMP_STEPS:-600}
 real_repeat=${REAL_REPEAT:-8}
@@ -51,6 +54,12 @@ train_for() {
     --epoch-pairs 300 --max-val-pairs 40 --set photometric=true --threads 1 --workers 1 --no-progress \
     --max-steps "${MAIN_STEPS:-80000}" >> "$run.log" 2>&1 || status=$?
   [ "$status" = 0 ] || [ "$status" = 124 ] || { echo "error: training exited with $status" >&2; exit "$status"; }
+}
+
+# own_depth_pairs: RedKitchen's and TUM's frames paired with their own depth (m23d data own-depth) -> $own
+own=datasets/real/metadata-own
+own_depth_pairs() {
+  [ -f "$own/train.pkl" ] || m23d data own-depth datasets/real --split train --split val_kitchen --split val
 }
 
 if [ "$stage" = compare ]; then
@@ -102,14 +111,26 @@ elif [ "$stage" = thick ]; then
   [ -f "$run/last.pt" ] || start=(--init-from "$init" --lr 5e-5 --set aug_thickness_m=0.02)
   train_for lite "$run" datasets/synth-v1w/metadata "${start[@]}"
 elif [ "$stage" = own ] || [ "$stage" = own-frozen ]; then
-  run=runs/lite-$stage own=datasets/real/metadata-own ownmix=datasets/mix-v1w-real-own
+  run=runs/lite-$stage ownmix=datasets/mix-v1w-real-own
   freeze=(); [ "$stage" = own ] || freeze=(--set freeze_image_backbone=true)
-  [ -f "$own/train.pkl" ] || m23d data own-depth datasets/real --split train --split val_kitchen --split val
+  own_depth_pairs
   [ -f "$ownmix/metadata/train.pkl" ] || m23d data mix "$ownmix" --source synth=datasets/synth-v1w \
     --source "real=datasets/real:$real_repeat" --source "own=$own:${OWN_REPEAT:-8}"
   start=(--resume "$run")
   [ -f "$run/last.pt" ] || start=(--init-from "$init" --lr 5e-5 "${freeze[@]}")
   train_for lite "$run" "$ownmix/metadata" "${start[@]}"
+elif [ "$stage" = tsdf ]; then
+  run=runs/lite-tsdf tsdf=datasets/real-tsdf tsdfmix=datasets/mix-v1w-tsdf-own
+  [ -f "$tsdf/metadata/train.pkl" ] || m23d data real "$tsdf" --fusion tsdf
+  own_depth_pairs
+  [ -f "$tsdfmix/metadata/train.pkl" ] || m23d data mix "$tsdfmix" --source synth=datasets/synth-v1w \
+    --source "real=$tsdf:$real_repeat" --source "own=$own:${OWN_REPEAT:-8}"
+  start=(--resume "$run")
+  if [ ! -f "$run/last.pt" ]; then
+    [ -f runs/lite-own/last.pt ] || { echo "error: run the own stage first (runs/lite-own/last.pt)" >&2; exit 2; }
+    start=(--init-from runs/lite-own/last.pt --lr 5e-5)
+  fi
+  train_for lite "$run" "$tsdfmix/metadata" "${start[@]}"
 else
-  echo "usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen [MINUTES]" >&2; exit 2
+  echo "usage: train_pretrained.sh compare|main|hybrid|stem|hybrid-real|heading|thick|own|own-frozen|tsdf [MINUTES]" >&2; exit 2
 fi

@@ -73,6 +73,7 @@ def test_real_mode_times_every_stage_and_the_reference_gives_the_same_pose(tmp_p
         real_points=20000,
         threads=[1],
         spin=["on"],
+        arena=["off", "on"],
         runs=1,
         warmup=0,
         model=None,
@@ -80,8 +81,12 @@ def test_real_mode_times_every_stage_and_the_reference_gives_the_same_pose(tmp_p
         compare_reference=True,
     )
     real = run_real(args)
-    rt = real["cases"][0]["runtime"]
-    assert set(rt["variants"]) == {"fast", "reference"} and set(rt["variants"]["fast"]) == set(STAGES)
-    assert rt["same_as_reference"] and rt["peak_rss_mib"] > 0 and "rre_deg" in rt
+    assert [c["arena"] for c in real["cases"]] == [False, True]
+    for case in real["cases"]:
+        rt = case["runtime"]
+        assert set(rt["variants"]) == {"fast", "reference"} and set(rt["variants"]["fast"]) == set(STAGES)
+        assert rt["same_as_reference"] and rt["peak_rss_mib"] > 0 and "rre_deg" in rt
+    off, on = (c["runtime"] for c in real["cases"])  # the memory arena changes no result
+    assert (off["num_inliers"], off["rre_deg"], off["rte_m"]) == (on["num_inliers"], on["rre_deg"], on["rte_m"])
     table = format_real_table({"real": real, "runs": 1})
-    assert "synth-sample" in table and "reference" in table
+    assert "synth-sample" in table and "reference" in table and "| arena |" in table.replace("  ", " ")

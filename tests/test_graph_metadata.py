@@ -78,3 +78,12 @@ def test_thread_spinning_follows_the_default_and_can_be_switched(tiny_model_path
         g = graph.MatcherGraph(tiny_model_path, num_threads=1, allow_spinning=flag)
         entries = g.session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
         assert entries == value
+
+
+def test_memory_arena_follows_the_default_and_can_be_switched(tiny_model_path):
+    from m23d_infer import graph
+
+    assert graph.MEMORY_ARENA is True
+    for flag, value in ((None, True), (True, True), (False, False)):
+        g = graph.MatcherGraph(tiny_model_path, num_threads=1, memory_arena=flag)
+        assert g.session.get_session_options().enable_cpu_mem_arena is value

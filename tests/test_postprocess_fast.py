@@ -122,6 +122,27 @@ def test_refine_pose_equals_the_reference(monkeypatch, cache, chunk):
         assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
 
 
+def test_refine_point_budget_is_an_even_subset_and_both_paths_agree():
+    """refine_max_points: the budgeted search matches an evenly spaced subset of the visible points (the same
+    subset for the reference and the fast path), and the refined poses are the same to the bit."""
+    pts, desc, fmap, kk = _scene(seed=7, smooth=True)
+    fine = _FineInputs.build(fmap, desc, pts)
+    R, t = _pose(rx=0.01, tx=0.02)
+    all_idx, _ = refine._visible_cells(fine, R, t, kk, 1, None)
+    idx, cell = refine._visible_cells(fine, R, t, kk, 1, None, max_points=100)
+    assert len(all_idx) > 300 and len(idx) == len(cell) == 100
+    assert np.array_equal(idx, all_idx[(np.arange(100) * len(all_idx)) // 100])
+    assert np.array_equal(refine._visible_cells(fine, R, t, kk, 1, None, max_points=10**6)[0], all_idx)
+    search = refine._WindowSearch(fine, 1, 12, keep=True)
+    assert _same(_guided_reference(fine, R, t, kk, 12, 1, None, 100), search.search(R, t, kk, 12, None, 100))
+    cfg = MatchingConfig(refine_radius_px=12, refine_min_radius_px=3, refine_max_points=150)
+    R0, t0 = _pose(rx=0.02, ry=-0.03, tx=0.08, ty=-0.05)
+    a = _refine_pose_reference(R0, t0, kk, fmap, desc, pts, cfg)
+    b = refine_pose(R0, t0, kk, fmap, desc, pts, cfg)
+    assert a.refined and a.radii == b.radii and a.num_matches == b.num_matches == 150
+    assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
+
+
 def test_fit_inlier_test_equals_opencvs():
     rng = np.random.default_rng(0)
     obj = rng.uniform([-1, -1, 2], [1, 1, 3], (500, 3))

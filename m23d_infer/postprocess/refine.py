@@ -143,9 +143,10 @@ def guided_matches(
     return _WindowSearch(fine, stride, r, keep=False).search(R, t, np.asarray(K, np.float64), radius, dist)
 
 
-def _visible_cells(fine: _FineInputs, R, t, K, stride, dist) -> tuple[np.ndarray, np.ndarray]:
+def _visible_cells(fine: _FineInputs, R, t, K, stride, dist, max_points: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The points that (R, t) puts in front of the camera, inside the fine map and not behind the surface
-    (z-buffer, module docstring), and the map cell (u, v) nearest to each one's projection."""
+    (z-buffer, module docstring), and the map cell (u, v) nearest to each one's projection. With
+    ``max_points`` > 0 and more visible points than that, ``max_points`` of them evenly spaced in point order."""
     hs, ws, _ = fine.grid.shape
     cam = fine.points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
     front = cam[:, 2] > MIN_DEPTH_M
@@ -163,7 +164,9 @@ def _visible_cells(fine: _FineInputs, R, t, K, stride, dist) -> tuple[np.ndarray
     key = (cell[:, 1] // zb) * (ws // zb + 1) + cell[:, 0] // zb
     nearest = np.full(int(key.max()) + 1, np.inf)
     np.minimum.at(nearest, key, z)
-    visible = z <= nearest[key] + ZBUFFER_TOLERANCE_M
+    visible = np.flatnonzero(z <= nearest[key] + ZBUFFER_TOLERANCE_M)
+    if 0 < max_points < len(visible):
+        visible = visible[(np.arange(max_points) * len(visible)) // max_points]
     return idx[visible], cell[visible]
 
 
@@ -171,7 +174,7 @@ def _empty_matches() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0)
 
 
-def _guided_reference(fine: _FineInputs, R, t, K, radius, stride, dist):
+def _guided_reference(fine: _FineInputs, R, t, K, radius, stride, dist, max_points: int = 0):
     """The reference window search (the fast one, :class:`_WindowSearch`, must equal it; tests compare them).
 
     Points grouped by TILE_CELLS x TILE_CELLS tile of the map: the similarities of a tile's points to
@@ -179,7 +182,7 @@ def _guided_reference(fine: _FineInputs, R, t, K, radius, stride, dist):
     first maximum (window pixels in row-major order, clipped at the map's edges) taken.
     """
     hs, ws, df = fine.grid.shape
-    idx, cell = _visible_cells(fine, R, t, K, stride, dist)
+    idx, cell = _visible_cells(fine, R, t, K, stride, dist, max_points)
     if len(idx) == 0:
         return _empty_matches()
     r = max(0, int(round(radius / stride)))
@@ -250,10 +253,10 @@ class _WindowSearch:
         a = np.sqrt(np.einsum("nd,nd->n", fine.descriptors, fine.descriptors).astype(np.float64) * (1 + 2 * gamma))
         self.tol = 4 * 2 * gamma * a * gmax + 1e-30  # (N,) float64
 
-    def search(self, R, t, K, radius, dist):
+    def search(self, R, t, K, radius, dist, max_points: int = 0):
         if not self.finite:
-            return _guided_reference(self.fine, R, t, K, radius, self.stride, dist)
-        idx, cell = _visible_cells(self.fine, R, t, K, self.stride, dist)
+            return _guided_reference(self.fine, R, t, K, radius, self.stride, dist, max_points)
+        idx, cell = _visible_cells(self.fine, R, t, K, self.stride, dist, max_points)
         if len(idx) == 0:
             return _empty_matches()
         r = max(0, int(round(radius / self.stride)))
@@ -381,13 +384,13 @@ def _close(obj, pix, rvec, tvec, K, dist, limit: float, fast: bool) -> np.ndarra
 def _refine(
     fine: _FineInputs, R, t, K, cfg: MatchingConfig, stride: int, dist, search, fast: bool = True
 ) -> RefinedPose:
-    """The rounds of :func:`refine_pose`, matching by ``search(R, t, K, radius, dist)``."""
+    """The rounds of :func:`refine_pose`, matching by ``search(R, t, K, radius, dist, max_points)``."""
     rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
     tvec = np.asarray(t, np.float64).reshape(3, 1)
     done, count = [], 0
     for radius in refine_radii(cfg):
         Rk, _ = cv2.Rodrigues(rvec)
-        pix, idx, _ = search(Rk, tvec.ravel(), K, radius, dist)
+        pix, idx, _ = search(Rk, tvec.ravel(), K, radius, dist, int(cfg.refine_max_points))
         if len(idx) < MIN_REFINE_MATCHES:
             break
         obj = fine.points[idx]
@@ -440,7 +443,7 @@ def _refine_pose_reference(
     K = np.asarray(K, np.float64)
     fine = _FineInputs.build(img_fine, pcd_fine, points)
 
-    def search(R_, t_, K_, radius, dist_):
-        return _guided_reference(fine, R_, t_, K_, radius, stride, dist_)
+    def search(R_, t_, K_, radius, dist_, max_points):
+        return _guided_reference(fine, R_, t_, K_, radius, stride, dist_, max_points)
 
     return _refine(fine, R, t, K, cfg, stride, dist, search, fast=False)

@@ -41,28 +41,29 @@ VARIANTS = {
 
 
 def session_options(
-    threads: int, level: str = "all", arena: bool | None = None, spin: bool = True, config=None, parallel: bool = False
+    threads: int,
+    level: str = "all",
+    arena: bool | None = None,
+    spin: bool | None = None,
+    config=None,
+    parallel: bool = False,
 ):
+    """MatcherGraph's options (``m23d_infer.graph.session_options``; None: its defaults) with another optimisation
+    level, extra session config entries or parallel execution (2 inter-op threads)."""
     import onnxruntime as ort
 
     from m23d_infer import graph
 
-    o = ort.SessionOptions()
+    o = graph.session_options(threads, allow_spinning=spin, memory_arena=arena)
     o.graph_optimization_level = {
         "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
         "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
         "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
         "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
     }[level]
-    o.enable_cpu_mem_arena = graph.MEMORY_ARENA if arena is None else arena
-    o.log_severity_level = 3
-    o.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-    o.intra_op_num_threads = int(threads)
     if parallel:
         o.execution_mode = ort.ExecutionMode.ORT_PARALLEL
         o.inter_op_num_threads = 2
-    else:
-        o.inter_op_num_threads = 1
     for k, v in (config or {}).items():
         o.add_session_config_entry(k, v)
     return o

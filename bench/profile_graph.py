@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from m23d_infer.tables import markdown_table
+
 
 def module_of(node_name: str, depth: int) -> str:
     """The exporting module of a node, ``/a/b/c/Op_3`` -> ``a/b`` at depth 2 (``(root)`` for unscoped nodes)."""
@@ -36,10 +38,10 @@ def profile(
     ``arena``: ORT's CPU memory arena (default: MatcherGraph's, ``m23d_infer.graph.MEMORY_ARENA``)."""
     import onnxruntime as ort
 
-    from m23d.bench.bench_ort_options import session_options
     from m23d_infer import graph_io
+    from m23d_infer.graph import session_options
 
-    options = session_options(threads, arena=arena)  # MatcherGraph's options
+    options = session_options(threads, memory_arena=arena)  # MatcherGraph's options
     with tempfile.TemporaryDirectory() as tmp:
         options.enable_profiling = True
         options.profile_file_prefix = str(Path(tmp) / "ort")
@@ -66,6 +68,8 @@ def profile(
         node_type[name] = e["args"].get("op_name", "?")
         per_run[run][name] += e["dur"] / 1000.0
 
+    total = float(np.median([sum(r.values()) for r in per_run]))
+
     def grouped(key) -> list:
         sums = collections.defaultdict(list)
         for r in per_run:
@@ -74,7 +78,6 @@ def profile(
                 acc[key(name)] += ms
             for k, v in acc.items():
                 sums[k].append(v)
-        total = float(np.median([sum(r.values()) for r in per_run]))
         rows = [{"name": k, "ms": float(np.median(v)), "share": float(np.median(v)) / total} for k, v in sums.items()]
         return sorted(rows, key=lambda row: -row["ms"])
 
@@ -86,7 +89,7 @@ def profile(
         "arena": bool(options.enable_cpu_mem_arena),
         "runs": runs,
         "wall_ms": float(np.median(walls)) * 1000.0,
-        "kernel_ms": float(np.median([sum(r.values()) for r in per_run])),
+        "kernel_ms": total,
         "nodes": len(node_type),
         "by_op": grouped(lambda n: node_type[n]),
         "by_module": grouped(lambda n: module_of(n, depth)),
@@ -101,11 +104,12 @@ def format_tables(result: dict, top: int) -> str:
         f" kernels {result['kernel_ms']:.1f} ms, {result['nodes']} nodes, median of {result['runs']} runs"
     ]
     for key, title in (("by_op", "operator"), ("by_module", "module"), ("by_node", "node")):
-        lines += ["", f"| {title} | ms | share |" + (" op |" if key == "by_node" else ""), "| --- | --- | --- |"]
-        lines[-1] += " --- |" if key == "by_node" else ""
-        for row in result[key][:top]:
-            extra = f" {row['op']} |" if key == "by_node" else ""
-            lines.append(f"| {row['name']} | {row['ms']:.2f} | {100 * row['share']:.1f} % |{extra}")
+        head = [title, "ms", "share"] + (["op"] if key == "by_node" else [])
+        rows = [
+            [row["name"], f"{row['ms']:.2f}", f"{100 * row['share']:.1f} %"] + ([row["op"]] if "op" in row else [])
+            for row in result[key][:top]
+        ]
+        lines += ["", markdown_table(head, rows)]
     return "\n".join(lines)
 
 

@@ -96,6 +96,29 @@ ALLOW_SPINNING = True
 MEMORY_ARENA = True
 
 
+def session_options(
+    num_threads: int | None = None, allow_spinning: bool | None = None, memory_arena: bool | None = None
+):
+    """The ``onnxruntime.SessionOptions`` of :class:`MatcherGraph`: all graph optimisations, ``num_threads``
+    intra-op threads and one inter-op thread (None: ORT's default), spinning and the memory arena as given
+    (None: ``ALLOW_SPINNING``, ``MEMORY_ARENA``)."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.enable_cpu_mem_arena = MEMORY_ARENA if memory_arena is None else bool(memory_arena)
+    options.log_severity_level = 3
+    # Spinning intra-op threads busy-wait between kernels (and briefly after a run); see ALLOW_SPINNING.
+    spin = ALLOW_SPINNING if allow_spinning is None else bool(allow_spinning)
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+    if num_threads is not None:
+        if num_threads < 1:
+            raise ConfigError(f"num_threads must be >= 1, got {num_threads}")
+        options.intra_op_num_threads = int(num_threads)
+        options.inter_op_num_threads = 1
+    return options
+
+
 class MatcherGraph:
     """An ONNX Runtime session over an exported m23d matcher.
 
@@ -117,18 +140,7 @@ class MatcherGraph:
             raise InputFileError(f"model file {path} is a directory, expected an .onnx file")
         if not path.is_file():
             raise InputFileError(f"model file {path} does not exist")
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.enable_cpu_mem_arena = MEMORY_ARENA if memory_arena is None else bool(memory_arena)
-        options.log_severity_level = 3
-        # Spinning intra-op threads busy-wait between kernels (and briefly after a run); see ALLOW_SPINNING.
-        spin = ALLOW_SPINNING if allow_spinning is None else bool(allow_spinning)
-        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-        if num_threads is not None:
-            if num_threads < 1:
-                raise ConfigError(f"num_threads must be >= 1, got {num_threads}")
-            options.intra_op_num_threads = int(num_threads)
-            options.inter_op_num_threads = 1
+        options = session_options(num_threads, allow_spinning, memory_arena)
         try:
             self.session = ort.InferenceSession(
                 str(path), sess_options=options, providers=available_providers(providers)

@@ -127,23 +127,28 @@ def make_real_inputs(
     frame: str | None = None,
     num_points: int = 20000,
     seed: int = 0,
+    depth_path: str | None = None,
 ) -> dict:
-    """Write one real input (image, cloud, K and, where known, the true T_cam_from_cloud) to ``path`` (.npz) for
-    the real-mode worker; returns its description. See the module docstring for the choice of input."""
+    """Write one real input (image, cloud, K and, where known, the true T_cam_from_cloud and the image's depth in
+    metres) to ``path`` (.npz) for the real-mode worker; returns its description. See the module docstring for the
+    choice of input."""
     from m23d_infer.io.readers import read_cloud, read_depth, read_image, read_intrinsics, read_pose
     from m23d_infer.metrics import backproject_pixels
 
     T_gt = np.full((4, 4), np.nan)
+    depth_m = np.zeros((0, 0), np.float32)  # none
     if image or cloud or intrinsics:
         if not (image and cloud and intrinsics):
             raise SystemExit("--image, --cloud and --intrinsics go together")
         img, pts, K = read_image(image), read_cloud(cloud), read_intrinsics(intrinsics)
+        if depth_path:
+            depth_m = read_depth(depth_path)
         desc = {"name": Path(image).name, "image": str(image), "cloud": str(cloud)}
     else:
         folder = Path(frame) if frame else (TUM_FRAME if (TUM_FRAME / "depth.png").is_file() else SAMPLE)
         if (folder / "depth.png").is_file() and (folder / "color.png").is_file():
             img = read_image(folder / "color.png")
-            depth = read_depth(folder / "depth.png", TUM_DEPTH_SCALE)
+            depth = depth_m = read_depth(folder / "depth.png", TUM_DEPTH_SCALE)
             v, u = np.nonzero(depth > 0)
             if len(v) > num_points:
                 keep = np.sort(np.random.default_rng(seed).choice(len(v), num_points, replace=False))
@@ -161,12 +166,14 @@ def make_real_inputs(
                 read_intrinsics(folder / "K.txt"),
             )
             T_gt = read_pose(folder / "gt_pose.txt")
+            if (folder / "depth.png").is_file():
+                depth_m = read_depth(folder / "depth.png")
             desc = {"name": folder.name, "frame": str(folder)}
         else:
             raise SystemExit(f"{folder}: neither color.png + depth.png nor image.png + cloud.ply + K.txt")
     pts = np.asarray(pts, np.float32)
     desc.update({"image_hw": [int(img.shape[0]), int(img.shape[1])], "cloud_points": int(len(pts))})
-    np.savez(path, image=img, cloud=pts, K=np.asarray(K, np.float64), T_gt=T_gt)
+    np.savez(path, image=img, cloud=pts, K=np.asarray(K, np.float64), T_gt=T_gt, depth=depth_m)
     return desc
 
 
@@ -201,11 +208,12 @@ def worker_real(
     spin: bool = True,
     compare_reference: bool = False,
     arena: bool = True,
+    depth_pose: bool = False,
 ) -> dict:
     """Stage timings of Registrar.register on one real input (no torch in this process), its outcome and peak
-    RSS; with ``compare_reference`` the reference postprocess too (refinement: ``refine._refine_pose_reference``;
-    fine matching: one similarity product per pair, ``matching._FINE_GEMM_MAX_MNK = 0``), call by call after the
-    fast one."""
+    RSS (``depth_pose``: the RGB-D pose, with the input's depth); with ``compare_reference`` the reference
+    postprocess too (refinement: ``refine._refine_pose_reference``; fine matching: one similarity product per pair,
+    ``matching._FINE_GEMM_MAX_MNK = 0``), call by call after the fast one."""
     from m23d_infer import Registrar, graph
     from m23d_infer import registrar as registrar_module
     from m23d_infer.metrics import rotation_error_deg, translation_error
@@ -215,6 +223,11 @@ def worker_real(
     graph.MEMORY_ARENA = bool(arena)
     data = np.load(inputs)
     image, cloud, K, T_gt = data["image"], data["cloud"], data["K"], data["T_gt"]
+    rgbd = {}
+    if depth_pose:
+        if "depth" not in data or data["depth"].size == 0:
+            raise SystemExit("--depth-pose needs the image's depth: a --frame with depth.png, or --depth")
+        rgbd = {"depth": data["depth"], "depth_pose": True}
     reg = Registrar(model, num_threads=threads)
     fine_mnk = matching._FINE_GEMM_MAX_MNK
     variants = {"fast": (refine.refine_pose, fine_mnk)}
@@ -228,7 +241,7 @@ def worker_real(
             registrar_module.refine_pose = fn  # what Registrar._refine calls
             matching._FINE_GEMM_MAX_MNK = mnk
             try:
-                r = reg.register(image, cloud, K)
+                r = reg.register(image, cloud, K, **rgbd)
             finally:
                 registrar_module.refine_pose = refine.refine_pose
                 matching._FINE_GEMM_MAX_MNK = fine_mnk
@@ -511,7 +524,10 @@ def run_real(args) -> dict:
     cache = Path(args.cache or tempfile.mkdtemp(prefix="m23d-bench-"))
     cache.mkdir(parents=True, exist_ok=True)
     inputs = cache / "real_inputs.npz"
-    desc = make_real_inputs(inputs, args.image, args.cloud, args.intrinsics, args.frame, args.real_points)
+    desc = make_real_inputs(
+        inputs, args.image, args.cloud, args.intrinsics, args.frame, args.real_points, depth_path=args.depth
+    )
+    desc["depth_pose"] = bool(args.depth_pose)
     cases = []
     grid = [(t, s == "on", a == "on") for t in args.threads for s in args.spin for a in args.arena]
     for t, spin, arena in grid:
@@ -535,6 +551,7 @@ def run_real(args) -> dict:
                 spin=spin,
                 compare_reference=args.compare_reference,
                 arena=arena,
+                depth_pose=args.depth_pose,
             ),
         }
         cases.append(case)
@@ -603,6 +620,10 @@ def main(argv=None) -> None:
         "(default: ../shared/realdata/tum-frame when present, else examples/synth-sample)",
     )
     p.add_argument("--real-points", type=int, default=20000, help="real mode: depth pixels in a frame's cloud")
+    p.add_argument("--depth", default=None, help="real mode: the image's depth (mm PNG) with --image")
+    p.add_argument(
+        "--depth-pose", action="store_true", help="real mode: time the RGB-D pose (register(..., depth_pose=True))"
+    )
     p.add_argument(
         "--compare-reference",
         action="store_true",

@@ -101,6 +101,9 @@ def register(
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="m23d ONNX model (default: the bundled one)."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Optional depth PNG of the image."),
     depth_scale: float = typer.Option(1000.0, "--depth-scale", help="Depth units per metre (1000 = mm)."),
+    depth_pose: bool = typer.Option(
+        False, "--depth-pose", help="With --depth: the RGB-D pose (the depth registered to the cloud, FPFH + ICP)."
+    ),
     distortion: Optional[str] = typer.Option(
         None, "--distortion", help="OpenCV distortion coefficients 'k1,k2,p1,p2[,k3]'."
     ),
@@ -159,6 +162,10 @@ def register(
     if not search and any(v is not None for v in search_options.values()):
         flag = next(k for k, v in search_options.items() if v is not None)
         raise fail(f"{flag} steers the search of the cloud's frame: add --search")
+    if depth_pose and depth is None:
+        raise fail("--depth-pose registers the image's depth to the cloud: add --depth DEPTH.png")
+    if depth_pose and search:
+        raise fail("--depth-pose finds the cloud's frame by itself: drop --search")
     if search and init_pose is not None:
         raise fail("--search and --init-pose do not go together: a prior already says where the camera is")
     T_init = read_pose(init_pose) if init_pose is not None else None
@@ -168,6 +175,8 @@ def register(
     if headings is not None:
         registrar.config = registrar.config.with_matching(search_headings=headings)
     found = {"search": True, "up": up, "time_budget_s": time_budget} if search else {"T_init": T_init}
+    if depth_pose:
+        found["depth_pose"] = True
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
         result = registrar.register(img, pts, K, depth=dep, dist=dist, **found)
@@ -279,6 +288,10 @@ def _summary(meta, path: Path) -> str:
         rows.append(("validation", f"RR {100 * float(val['RR']):.1f} %{pairs} at step {val.get('step', '?')}"))
     rows.append(("acceptance", f"{describe_rule(cfg.matching)}"))
     rows.append(("", _rule_source(meta)))
+    m = cfg.matching
+    rows.append(
+        ("rgb-d rule", f"depth_min_fitness={m.depth_min_fitness:g}, depth_min_stability={m.depth_min_stability:g}")
+    )
     exp = prov.get("export")
     if isinstance(exp, dict):
         rows.append(

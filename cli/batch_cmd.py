@@ -7,11 +7,16 @@ from typing import Optional
 
 import typer
 
-from m23d.cli.common import user_errors
+from m23d.cli.common import fail, user_errors
 
 
 def make_engine(
-    model: Optional[Path], threads: Optional[int], seed: int, workers: Optional[int], address: Optional[str]
+    model: Optional[Path],
+    threads: Optional[int],
+    seed: int,
+    workers: Optional[int],
+    address: Optional[str],
+    depth_pose: bool = False,
 ):
     """The engine the options ask for: sequential (neither --workers nor --address) or Ray."""
     from m23d_infer.batch import RegistrarSpec, SequentialEngine
@@ -24,6 +29,7 @@ def make_engine(
         model=None if model is None else str(model.resolve() if address is None else model),
         num_threads=threads,
         seed=seed,
+        depth_pose=depth_pose,
     )
     if workers is None and address is None:
         return SequentialEngine(spec)
@@ -52,14 +58,19 @@ def register_batch_command(
     seed: int = typer.Option(0, "--seed", help="RANSAC seed."),
     depth: bool = typer.Option(True, "--depth/--no-depth", help="Pass the depth maps the manifest names."),
     depth_scale: float = typer.Option(1000.0, "--depth-scale", help="Depth units per metre where a row gives none."),
+    depth_pose: bool = typer.Option(
+        False, "--depth-pose", help="The RGB-D pose of every pair (its depth registered to the cloud; needs --depth)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register every pair of MANIFEST, streaming one JSON line per pair to --out (the keys of `register --json`
     plus id, error and warnings). A failed pair records its error; a rerun skips the ids already in --out."""
     from m23d_infer.batch import read_manifest, register_batch
 
+    if depth_pose and not depth:
+        raise fail("--depth-pose registers each pair's depth to its cloud: drop --no-depth")
     items = read_manifest(manifest, use_depth=depth, depth_scale=depth_scale)
-    with make_engine(model, threads, seed, workers, address) as engine:
+    with make_engine(model, threads, seed, workers, address, depth_pose) as engine:
         summary = register_batch(items, out, engine, progress=not quiet)
     typer.echo(summary.line(), err=True)
     typer.echo(f"results in {out}", err=True)

@@ -26,6 +26,8 @@ def bench(
     compare_reference: bool = typer.Option(
         False, "--compare-reference", help="Real mode: also time the reference postprocess."
     ),
+    depth: Optional[Path] = typer.Option(None, "--depth", help="Real mode: the image's depth (mm PNG), with --image."),
+    depth_pose: bool = typer.Option(False, "--depth-pose", help="Real mode: time the RGB-D pose (needs depth)."),
     configs: List[Preset] = typer.Option(
         [Preset("small"), Preset("paper")],
         "--config",
@@ -69,11 +71,20 @@ def bench(
         "--arena",
         *map(value, arena),
     ]
-    for flag, path in (("--image", image), ("--cloud", cloud), ("--intrinsics", intrinsics), ("--frame", frame)):
+    paths = (
+        ("--image", image),
+        ("--cloud", cloud),
+        ("--intrinsics", intrinsics),
+        ("--frame", frame),
+        ("--depth", depth),
+    )
+    for flag, path in paths:
         if path is not None:
             argv += [flag, str(path)]
     if compare_reference:
         argv.append("--compare-reference")
+    if depth_pose:
+        argv.append("--depth-pose")
     if model is not None:
         argv += ["--model", str(model)]
     if no_eager:

@@ -31,6 +31,9 @@ def eval_command(
         True, "--pairs/--summary-only", help="With --out: include the per-pair records (default) or only the summary."
     ),
     depth: bool = typer.Option(False, "--depth/--no-depth", help="Give the registrar the image's depth (default: no)."),
+    depth_pose: bool = typer.Option(
+        False, "--depth-pose", help="The RGB-D pose: register the image's depth to the cloud (implies --depth)."
+    ),
     root: Optional[Path] = typer.Option(None, "--root", help="Data root (default: next to the metadata)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N pairs."),
     every: int = typer.Option(1, "--every", help="Only every K-th pair (an even subsample of all scenes)."),
@@ -69,6 +72,8 @@ def eval_command(
         prior_translation_m=prior_translation_m,
         flags={"search": search, "up_known": up_known},
     )
+    if depth_pose and search:
+        raise fail("--depth-pose finds the cloud's frame by itself: drop --search")
     from m23d_infer.dataset import check_files, metadata_root, read_metadata, subsample
     from m23d_infer.evaluate import evaluate
 
@@ -92,10 +97,10 @@ def eval_command(
         from m23d.cli.batch_cmd import make_engine
         from m23d_infer.batch import evaluate_batch
 
-        with make_engine(model, threads, 0, workers, address) as engine:
-            report = evaluate_batch(metadata, engine, **options)
+        with make_engine(model, threads, 0, workers, address, depth_pose) as engine:
+            report = evaluate_batch(metadata, engine, depth_pose=depth_pose, **options)
     else:
-        report = evaluate(metadata, Registrar(model=model, num_threads=threads), **options)
+        report = evaluate(metadata, Registrar(model=model, num_threads=threads), depth_pose=depth_pose, **options)
     if chosen.name != "near":
         sizes = ", ".join(f"{k} {v}" for k, v in chosen.to_dict().items() if k != "name")
         typer.echo(f"protocol {chosen.name}: {sizes}")

@@ -78,6 +78,10 @@ REGISTER_KEYS = (
     "moved_from_prior_m",
     "search_tried",
     "search_best",
+    "pose_source",
+    "depth_fitness",
+    "depth_rmse_m",
+    "depth_stability",
 )
 
 
@@ -374,6 +378,10 @@ def error_record(item_id: str, exc: BaseException) -> dict:
         "moved_from_prior_m": None,
         "search_tried": None,
         "search_best": None,
+        "pose_source": None,
+        "depth_fitness": None,
+        "depth_rmse_m": None,
+        "depth_stability": None,
         "error": message,
         "warnings": [],
     }
@@ -389,6 +397,7 @@ class RegistrarSpec:
     seed: int = 0
     max_points: int | None = None
     providers: tuple[str, ...] | None = None
+    depth_pose: bool = False  # register(..., depth_pose=True): the RGB-D pose of every pair (each needs its depth)
 
     def build(self):
         from m23d_infer.registrar import DEFAULT_MAX_POINTS, Registrar
@@ -446,7 +455,8 @@ class PairWorker:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", UserWarning)
                 img, pts, K, dep = load_item(item)
-                result = self.registrar.register(img, pts, K, depth=dep, T_init=item.init_pose)
+                extra = {"depth_pose": True} if self.spec.depth_pose else {}
+                result = self.registrar.register(img, pts, K, depth=dep, T_init=item.init_pose, **extra)
             return {"id": item.id, **result.to_dict(), "error": None, "warnings": [str(w.message) for w in caught]}
         except Exception as exc:  # any failure of one pair is that pair's record, never the end of the run
             return error_record(item.id, exc)
@@ -466,8 +476,14 @@ class PairWorker:
             pair = load_pair(entry, root, self._k_cache)
             case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
             t = time.perf_counter()
+            depth_pose = {"depth_pose": True} if self.spec.depth_pose else {}
             reg = self.registrar.register(
-                pair.image, case.cloud, pair.K, depth=pair.depth if use_depth else None, **case.register_kwargs()
+                pair.image,
+                case.cloud,
+                pair.K,
+                depth=pair.depth if use_depth or self.spec.depth_pose else None,
+                **case.register_kwargs(),
+                **depth_pose,
             )
             return reg, time.perf_counter() - t
         except Exception as exc:
@@ -699,10 +715,12 @@ def evaluate_batch(
     every: int = 1,
     out_pairs: bool = True,
     protocol=None,
+    depth_pose: bool = False,
 ):
     """:func:`m23d_infer.evaluate.evaluate` with the registrations made by ``engine``'s workers.
 
-    The arguments are those of ``evaluate`` (the registrar is the one ``engine`` builds in each worker).
+    The arguments are those of ``evaluate`` (the registrar is the one ``engine`` builds in each worker; with
+    ``depth_pose`` its spec must say ``depth_pose`` too, as ``m23d eval --depth-pose`` builds it).
     The workers register; this process reads each pair again and computes its metrics with
     ``evaluate``'s own code, in split order, so the report equals the sequential one (per-pair
     ``seconds`` are the workers' registration times; a pair whose worker died twice is a failed pair
@@ -730,6 +748,7 @@ def evaluate_batch(
         limit=limit,
         every=every,
         protocol=protocol,
+        depth_pose=depth_pose,
     )
     for pair, seconds in zip(report.pairs, replay.seconds):
         pair.seconds = seconds

@@ -156,6 +156,18 @@ class MatchingConfig:
     # training fragments' centres lie 1.3-3.0 m ahead, median 1.8 m). Unused without search.
     search_headings: int = 12
     search_distance_m: float = 1.8
+    # RGB-D pose (Registrar.register(..., depth=D, depth_pose=True), m23d_infer.postprocess.depth_pose): the image's
+    # depth and the cloud voxelised at depth_voxel_m, FPFH matches, depth_ransac_iterations 3-point RANSAC draws
+    # with inliers within depth_ransac_distance_m, point-to-plane ICP with correspondences within
+    # depth_icp_distance_m; accepted when that fraction of the depth points (the ICP's fitness) reaches
+    # depth_min_fitness and the matched surface's stability (0: it can slide, 1 at best) depth_min_stability
+    # (bench/calibrate_depth_pose.py). Unused without depth_pose.
+    depth_voxel_m: float = 0.05
+    depth_ransac_iterations: int = 100000
+    depth_ransac_distance_m: float = 0.075
+    depth_icp_distance_m: float = 0.05
+    depth_min_fitness: float = 0.65  # the rule chosen on val (bench/results/depth_pose_calibration.json)
+    depth_min_stability: float = 0.004
 
     def __post_init__(self) -> None:
         _check_matching(self)
@@ -189,6 +201,12 @@ _MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "prior_min_points": (1, float("inf"), True, False),
     "search_headings": (1, float("inf"), True, False),
     "search_distance_m": (0.0, float("inf"), False, False),
+    "depth_voxel_m": (0.0, float("inf"), False, False),
+    "depth_ransac_iterations": (1, float("inf"), True, False),
+    "depth_ransac_distance_m": (0.0, float("inf"), False, False),
+    "depth_icp_distance_m": (0.0, float("inf"), False, False),
+    "depth_min_fitness": (0.0, 1.0, True, True),
+    "depth_min_stability": (0.0, 1.0, True, True),
 }
 
 

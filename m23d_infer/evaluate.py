@@ -107,6 +107,7 @@ class EvalReport:
     seconds: float = 0.0
     model: dict[str, Any] = field(default_factory=dict)  # the model file and its provenance, when known
     protocol: dict[str, Any] = field(default_factory=lambda: {"name": "near"})  # EvalProtocol.to_dict()
+    depth_pose: bool = False  # the registrar's RGB-D pose (register(..., depth_pose=True))
 
     def table(self) -> str:
         """The per-scene table in the layout of the paper's Tables I-II: one column per
@@ -122,6 +123,7 @@ class EvalReport:
         return {
             "metadata": self.metadata,
             "use_depth": self.use_depth,
+            "depth_pose": self.depth_pose,
             "protocol": self.protocol,
             "model": self.model,
             "metric_config": self.metric_config.to_dict(),
@@ -220,6 +222,7 @@ def evaluate(
     every: int = 1,
     out_pairs: bool = True,
     protocol: EvalProtocol | None = None,
+    depth_pose: bool = False,
 ) -> EvalReport:
     """Register every pair of a split and compute IR / FMR / RR / RRE / RTE.
 
@@ -237,6 +240,7 @@ def evaluate(
         out_pairs: write the per-pair records to ``out_json`` too (False: the summary only).
         protocol: ``near`` (None, the default: the pairs as stored), ``any`` or ``prior``; see the module
             docstring and :mod:`m23d_infer.protocols`.
+        depth_pose: the registrar's RGB-D pose, ``register(..., depth=..., depth_pose=True)`` (implies ``use_depth``).
 
     Raises:
         DataError: the metadata is invalid, or refers to a missing file (the first one is named;
@@ -245,6 +249,8 @@ def evaluate(
     """
     t0 = time.perf_counter()
     protocol = protocol or EvalProtocol()
+    use_depth = use_depth or depth_pose
+    extra = {"depth_pose": True} if depth_pose else {}
     entries, root = checked_entries(metadata_path, root, every, limit, out_json)
     k_cache: dict[str, np.ndarray] = {}
     results: list[PairResult] = []
@@ -256,7 +262,12 @@ def evaluate(
             reason = ""
             try:
                 reg = registrar.register(
-                    pair.image, case.cloud, pair.K, depth=pair.depth if use_depth else None, **case.register_kwargs()
+                    pair.image,
+                    case.cloud,
+                    pair.K,
+                    depth=pair.depth if use_depth else None,
+                    **case.register_kwargs(),
+                    **extra,
                 )
             except M23DError as exc:  # a pair the registrar refuses is a failed pair, not the end of the run
                 reg, reason = None, f"{type(exc).__name__}: {exc}"
@@ -309,6 +320,7 @@ def evaluate(
         seconds=time.perf_counter() - t0,
         model=model_record(registrar),
         protocol=protocol.to_dict(),
+        depth_pose=depth_pose,
     )
     if out_json is not None:
         report.write_json(out_json, pairs=out_pairs)

@@ -14,6 +14,7 @@ import numpy as np
 from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
 from m23d_infer.hypotheses import IMAGE_UP, parse_up, pose_hypotheses
+from m23d_infer.postprocess.depth_pose import depth_points, depth_pose
 from m23d_infer.postprocess.matching import coarse_match, fine_match
 from m23d_infer.postprocess.pnp import PnPResult, reprojection_errors, required_correspondences, solve_pnp
 from m23d_infer.postprocess.refine import refine_pose
@@ -141,6 +142,7 @@ class Registrar:
         up=None,
         camera_up=None,
         time_budget_s: float | None = None,
+        depth_pose: bool = False,
     ) -> Registration:
         """Estimate the pose of the camera that took ``image`` relative to ``cloud``.
 
@@ -153,8 +155,8 @@ class Registrar:
                 10 % NaN/Inf rows are dropped with a warning; a cloud spanning more than 100 m or far
                 sparser than the model's voxel size (millimetres?) is refused.
             K: (3, 3) intrinsics of ``image`` in pixels.
-            depth: optional (H, W) depth of the image in metres (0 = no depth); only marks which
-                image patches can match.
+            depth: optional (H, W) depth of the image in metres (0 = no depth). Alone it only marks which
+                image patches can match; with ``depth_pose`` it also gives the pose.
             dist: optional OpenCV distortion coefficients of ``image`` (4, 5, 8, 12 or 14; used by PnP).
             T_init: optional pose prior, a (4, 4) camera-from-cloud guess (as ``T_cam_from_cloud``). The
                 cloud is moved into the prior camera's frame and cropped to its view frustum, widened by
@@ -174,6 +176,13 @@ class Registrar:
                 None: a level camera, the image's up (0, -1, 0).
             time_budget_s: with ``search``, stop trying guesses once this many seconds have passed
                 (the guess running then is finished); None: try them all.
+            depth_pose: an RGB-D registration (needs ``depth``): the depth, back-projected into the camera frame,
+                is registered to the cloud (:mod:`m23d_infer.postprocess.depth_pose`: FPFH + RANSAC + ICP, with
+                the image model's pose as a second ICP start); ``success`` is then the ICP's fitness and the matched
+                surface's stability against ``MatchingConfig.depth_min_fitness`` and ``depth_min_stability``,
+                ``confidence`` the fitness, ``inliers`` the image matches
+                within ``pnp_reprojection_px`` of the pose, ``pose_source`` which start won. It needs no frame
+                search (not combined with ``search``) and takes a prior as usual.
 
         Returns:
             Registration with ``T_cam_from_cloud`` (x_cam = R p + t) and ``success``/``reason``.
@@ -185,7 +194,11 @@ class Registrar:
                 depth, distortion or prior (not a finite rigid 4x4), with a message saying what to fix.
             ModelFormatError: the graph failed to run on valid inputs (not an m23d model after all).
         """
+        if depth_pose and depth is None:
+            raise ConfigError("depth_pose registers the image's depth to the cloud: pass depth (H, W, metres)")
         if search:
+            if depth_pose:
+                raise ConfigError("depth_pose finds the cloud's frame by itself: drop search")
             if T_init is not None:
                 raise ConfigError("search and T_init do not go together: a prior already says where the camera is")
             return self._register_search(image, cloud, K, depth, dist, up, camera_up, time_budget_s)
@@ -232,6 +245,12 @@ class Registrar:
             pnp = solve_pnp(fine.pixels, matched_points, prepared.K, dist, cfg.matching, self.seed)
         with timer("refine"):
             pnp = self._refine(pnp, out, pyramid.points[0], fine.pixels, matched_points, prepared.K, dist)
+        depth_fields: dict = {}
+        if depth_pose:
+            with timer("depth"):
+                pnp, depth_fields = self._depth_pose(
+                    pnp, depth, K, dist, points0, fine.pixels, matched_points, prepared.K
+                )
 
         sx, sy = prepared.scale
         pixels = np.empty_like(fine.pixels, dtype=np.float64)
@@ -246,7 +265,10 @@ class Registrar:
                 "and the cloud do not seem to show the same scene"
             )
         coverage = inlier_coverage(fine.pixels, inliers, cfg.image_size(), cfg.matching.coverage_grid)
-        success, reason = self._accept(pnp.success, pnp_reason, inliers, coverage)
+        if depth_pose:
+            success, reason = self._accept_depth(pnp.success, pnp.reason, depth_fields)
+        else:
+            success, reason = self._accept(pnp.success, pnp_reason, inliers, coverage)
         T = pnp.T_cam_from_cloud if pnp.success else np.eye(4)
         if not np.isfinite(T).all():  # solve_pnp guards this; never report a non-finite pose
             T, success, reason = np.eye(4), False, "the pose is not finite"
@@ -272,10 +294,11 @@ class Registrar:
             success=success,
             reason="" if success else (reason or "pose rejected"),
             pose_found=bool(pnp.success and np.isfinite(T).all()),
-            confidence=self._confidence(inliers) if success else 0.0,
+            confidence=(depth_fields["depth_fitness"] if depth_pose else self._confidence(inliers)) if success else 0.0,
             inlier_coverage=coverage,
             timings=t,
             **prior_fields,
+            **depth_fields,
         )
 
     # ---- helpers ----
@@ -449,6 +472,47 @@ class Registrar:
             return pnp
         err, z = reprojection_errors(pixels, matched_points, K, dist, ref.R, ref.t)
         return replace(pnp, R=ref.R, t=ref.t, inliers=(err < m.pnp_reprojection_px) & (z > 0))
+
+    def _depth_pose(self, pnp, depth, K, dist, points0, pixels, matched_points, K_model) -> tuple[PnPResult, dict]:
+        """The RGB-D pose (``register(depth_pose=True)``) in the frame of ``points0``, as a PnPResult (inliers: the
+        image matches within ``pnp_reprojection_px`` of it) and the Registration's depth fields."""
+        m, p = self.config.matching, self.config.patches
+        cam = depth_points(
+            np.nan_to_num(np.asarray(depth, np.float64), nan=0.0), np.asarray(K, np.float64), p.max_depth, dist
+        )
+        T_image = pnp.T_cam_from_cloud if pnp.success else None
+        dp = depth_pose(cam, points0, m, T_image, self.seed)
+        fields = {
+            "pose_source": {"depth": "depth", "image": "image+depth"}.get(dp.source, "depth"),
+            "depth_fitness": float(dp.fitness),
+            "depth_rmse_m": float(dp.rmse_m) if np.isfinite(dp.rmse_m) else None,
+            "depth_stability": float(dp.stability),
+        }
+        if not dp.found:
+            return replace(pnp, success=False, reason=dp.reason), fields
+        R, t = dp.T_cam_from_cloud[:3, :3], dp.T_cam_from_cloud[:3, 3]
+        err, z = reprojection_errors(pixels, matched_points, K_model, dist, R, t)
+        inliers = (err < m.pnp_reprojection_px) & (z > 0)
+        return replace(pnp, success=True, reason="", R=R, t=t, inliers=inliers), fields
+
+    def _accept_depth(self, found: bool, reason: str, fields: dict) -> tuple[bool, str]:
+        """The RGB-D acceptance rule: the ICP's fitness >= MatchingConfig.depth_min_fitness and the matched
+        surface's stability >= depth_min_stability."""
+        m = self.config.matching
+        if not found:
+            return False, reason
+        fit, stab = fields["depth_fitness"], fields["depth_stability"]
+        if fit < m.depth_min_fitness:
+            return False, (
+                f"the cloud explains {fit:.0%} of the depth under the best pose (depth_min_fitness "
+                f"{m.depth_min_fitness:g}): the depth and the cloud do not seem to show the same surface"
+            )
+        if stab < m.depth_min_stability:
+            return False, (
+                f"the matched surface could slide (stability {stab:.3f} below depth_min_stability "
+                f"{m.depth_min_stability:g}: mostly one plane or a corridor), so the pose along it is a guess"
+            )
+        return True, ""
 
     def _accept(
         self, pnp_success: bool, reason: str, inliers: np.ndarray, coverage: float | None = None

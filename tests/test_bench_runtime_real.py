@@ -59,13 +59,9 @@ def test_explicit_files_and_the_sample_layout(tmp_path):
         make_real_inputs(tmp_path / "x.npz", image=str(SAMPLE / "image.png"))
 
 
-@pytest.mark.slow
-def test_real_mode_times_every_stage_and_the_reference_gives_the_same_pose(tmp_path):
-    from m23d_infer.graph import DEFAULT_MODEL_PATH
-
-    if not DEFAULT_MODEL_PATH.is_file() or not (SAMPLE / "image.png").is_file():
-        pytest.skip("no bundled model or sample")
-    args = argparse.Namespace(
+def _real_args(tmp_path, **changes) -> argparse.Namespace:
+    """bench/runtime.py's options for one real-mode run on the sample, one thread, one run."""
+    args = dict(
         image=None,
         cloud=None,
         intrinsics=None,
@@ -73,13 +69,25 @@ def test_real_mode_times_every_stage_and_the_reference_gives_the_same_pose(tmp_p
         real_points=20000,
         threads=[1],
         spin=["on"],
-        arena=["off", "on"],
+        arena=["on"],
         runs=1,
         warmup=0,
         model=None,
         cache=str(tmp_path),
-        compare_reference=True,
+        compare_reference=False,
+        depth=None,
+        depth_pose=False,
     )
+    return argparse.Namespace(**{**args, **changes})
+
+
+@pytest.mark.slow
+def test_real_mode_times_every_stage_and_the_reference_gives_the_same_pose(tmp_path):
+    from m23d_infer.graph import DEFAULT_MODEL_PATH
+
+    if not DEFAULT_MODEL_PATH.is_file() or not (SAMPLE / "image.png").is_file():
+        pytest.skip("no bundled model or sample")
+    args = _real_args(tmp_path, arena=["off", "on"], compare_reference=True)
     real = run_real(args)
     assert [c["arena"] for c in real["cases"]] == [False, True]
     for case in real["cases"]:
@@ -90,3 +98,16 @@ def test_real_mode_times_every_stage_and_the_reference_gives_the_same_pose(tmp_p
     assert (off["num_inliers"], off["rre_deg"], off["rte_m"]) == (on["num_inliers"], on["rre_deg"], on["rte_m"])
     table = format_real_table({"real": real, "runs": 1})
     assert "synth-sample" in table and "reference" in table and "| arena |" in table.replace("  ", " ")
+
+
+@pytest.mark.slow
+def test_real_mode_times_the_rgbd_pose(tmp_path):
+    from m23d_infer.graph import DEFAULT_MODEL_PATH
+
+    if not DEFAULT_MODEL_PATH.is_file() or not (SAMPLE / "depth.png").is_file():
+        pytest.skip("no bundled model or sample")
+    args = _real_args(tmp_path, depth_pose=True)
+    real = run_real(args)
+    rt = real["cases"][0]["runtime"]
+    assert real["input"]["depth_pose"] and rt["variants"]["fast"]["depth"]["median"] > 0
+    assert rt["success"] and rt["rte_m"] < 0.05

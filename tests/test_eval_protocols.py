@@ -218,7 +218,7 @@ def test_prior_hands_the_registrar_a_prior_of_the_asked_size(split):
 
 def test_the_batch_workers_apply_the_same_protocol(split):
     """evaluate_batch: the workers transform the pairs (PairWorker.eval_pair), this process scores them."""
-    from m23d_infer.batch import PairWorker, evaluate_batch
+    from m23d_infer.batch import PairWorker, RegistrarSpec, evaluate_batch
 
     class FakeEngine:
         def __init__(self, worker):
@@ -237,6 +237,7 @@ def test_the_batch_workers_apply_the_same_protocol(split):
     for proto, stub_kw in ((EvalProtocol("any", seed=9), {}), (EvalProtocol("prior", seed=9), {"use_prior": True})):
         worker = PairWorker.__new__(PairWorker)
         worker.registrar, worker._k_cache, worker.pairs = Oracle(split, _delta(), **stub_kw), {}, 0
+        worker.spec = RegistrarSpec()
         batch = evaluate_batch(split, FakeEngine(worker), progress=False, protocol=proto)
         seq = evaluate(split, Oracle(split, _delta(), **stub_kw), progress=False, protocol=proto)
         for a, b in zip(batch.pairs, seq.pairs):

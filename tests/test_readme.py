@@ -48,6 +48,15 @@ def test_main_job_command_registers_the_sample():
                 p.unlink(missing_ok=True)
 
 
+def test_rgbd_command_registers_the_sample_with_its_depth():
+    command = _code_block("RGB-D frames", "bash")
+    assert command.startswith("m23d register ") and "--depth-pose" in command
+    res = subprocess.run(["bash", "-c", command], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    result = json.loads(res.stdout)
+    assert result["success"] and result["pose_source"] != "image" and result["depth_fitness"] > 0
+
+
 def test_python_example_runs_with_the_bundled_model():
     code = _code_block("Python API", "python")
     assert "Registrar()" in code

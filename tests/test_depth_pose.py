@@ -209,3 +209,29 @@ def test_stability_is_zero_for_a_plane_and_high_for_a_box_corner():
     normals = np.concatenate([up, np.tile([0.0, 1.0, 0.0], (len(g), 1)), np.tile([1.0, 0.0, 0.0], (len(g), 1))])
     assert _stability(corner, normals) > 0.05
     assert _stability(corner[:5], normals[:5]) == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no bundled model")
+def test_rgbd_pose_from_four_threads_matches_sequential(sample):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from m23d_infer import Registrar
+
+    cloud, depth, K, _ = sample
+    image = read_image(SAMPLE / "image.png")
+    R, t = _rigid(np.random.default_rng(6))
+    clouds = [cloud, cloud @ R.T + t]  # two frames of the same cloud
+    reg = Registrar()
+    sequential = [reg.register(image, c, K, depth=depth, depth_pose=True) for c in clouds]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        threaded = list(
+            pool.map(lambda i: reg.register(image, clouds[i], K, depth=depth, depth_pose=True), [0, 1, 1, 0])
+        )
+    for i, res in zip([0, 1, 1, 0], threaded):
+        np.testing.assert_array_equal(res.T_cam_from_cloud, sequential[i].T_cam_from_cloud)
+        assert (res.success, res.depth_fitness, res.depth_stability) == (
+            sequential[i].success,
+            sequential[i].depth_fitness,
+            sequential[i].depth_stability,
+        )

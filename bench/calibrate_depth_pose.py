@@ -56,7 +56,7 @@ def collect(subset: Subset, role: str, model=None, progress: bool = True) -> lis
     from m23d_infer.progress import progress_bar
     from m23d_infer.registrar import Registrar
 
-    registrar = Registrar(model, num_threads=1) if model else Registrar(num_threads=1)
+    registrar = Registrar(model, num_threads=1)  # None: the bundled model
     entries = subsample(read_metadata(subset.metadata), subset.every)
     root = metadata_root(subset.metadata)
     pairs = [load_pair(e, root) for e in entries]

@@ -410,6 +410,10 @@ class RegistrarSpec:
             max_points=DEFAULT_MAX_POINTS if self.max_points is None else self.max_points,
         )
 
+    def register_options(self) -> dict:
+        """The keyword arguments every ``Registrar.register`` call of a worker adds (``depth_pose``)."""
+        return {"depth_pose": True} if self.depth_pose else {}
+
     def with_threads(self, num_threads: int | None) -> "RegistrarSpec":
         return replace(self, num_threads=num_threads)
 
@@ -455,8 +459,8 @@ class PairWorker:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", UserWarning)
                 img, pts, K, dep = load_item(item)
-                extra = {"depth_pose": True} if self.spec.depth_pose else {}
-                result = self.registrar.register(img, pts, K, depth=dep, T_init=item.init_pose, **extra)
+                options = self.spec.register_options()
+                result = self.registrar.register(img, pts, K, depth=dep, T_init=item.init_pose, **options)
             return {"id": item.id, **result.to_dict(), "error": None, "warnings": [str(w.message) for w in caught]}
         except Exception as exc:  # any failure of one pair is that pair's record, never the end of the run
             return error_record(item.id, exc)
@@ -476,14 +480,13 @@ class PairWorker:
             pair = load_pair(entry, root, self._k_cache)
             case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
             t = time.perf_counter()
-            depth_pose = {"depth_pose": True} if self.spec.depth_pose else {}
             reg = self.registrar.register(
                 pair.image,
                 case.cloud,
                 pair.K,
                 depth=pair.depth if use_depth or self.spec.depth_pose else None,
                 **case.register_kwargs(),
-                **depth_pose,
+                **self.spec.register_options(),
             )
             return reg, time.perf_counter() - t
         except Exception as exc:

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from m23d_infer.config import MatchingConfig
+from m23d_infer.metrics import backproject_pixels
 from m23d_infer.preprocess.pyramid import voxel_downsample
 
 __all__ = ["DepthPose", "depth_points", "depth_pose"]
@@ -84,11 +85,9 @@ def depth_points(depth: np.ndarray, K: np.ndarray, max_depth: float, dist: np.nd
     v, u = np.nonzero((depth > 0) & (depth <= max_depth))
     z = depth[v, u]
     uv = np.stack([u, v], axis=1).astype(np.float64)
-    if dist is not None:
-        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), np.asarray(K, np.float64), dist).reshape(-1, 2)
-    else:
-        y = (uv[:, 1] - K[1, 2]) / K[1, 1]
-        xy = np.stack([(uv[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0], y], axis=1)
+    if dist is None:
+        return backproject_pixels(uv, z, K)
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), np.asarray(K, np.float64), dist).reshape(-1, 2)
     return np.concatenate([xy * z[:, None], z[:, None]], axis=1)
 
 

@@ -145,11 +145,14 @@ def choose_rule(
     return (best[1], True) if best is not None else ((1.0, 1.0), False)
 
 
-def table(records: Sequence[dict], rule: tuple[float, float]) -> str:
+def table(records: Sequence[dict], rule, summarise_records=None) -> str:
+    """The per-subset table (val, then test) under ``rule``; ``summarise_records(records, rule)`` gives each row's
+    figures (default :func:`summarise`; the colour pose's calibration passes its own)."""
+    summarise_records = summarise_records or summarise
     rows = []
     for role in ("val", "test"):
         for name in dict.fromkeys(r["subset"] for r in records if r["role"] == role):
-            s = summarise([r for r in records if r["role"] == role and r["subset"] == name], rule)
+            s = summarise_records([r for r in records if r["role"] == role and r["subset"] == name], rule)
             rows.append(
                 [
                     role,

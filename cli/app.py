@@ -104,6 +104,11 @@ def register(
     depth_pose: bool = typer.Option(
         False, "--depth-pose", help="With --depth: the RGB-D pose (the depth registered to the cloud, FPFH + ICP)."
     ),
+    color_pose: bool = typer.Option(
+        False,
+        "--color-pose",
+        help="The cloud's colours: match the image to renderings of the coloured cloud (XFeat keypoints + PnP).",
+    ),
     distortion: Optional[str] = typer.Option(
         None, "--distortion", help="OpenCV distortion coefficients 'k1,k2,p1,p2[,k3]'."
     ),
@@ -138,7 +143,7 @@ def register(
 
     from m23d_infer import Registrar
     from m23d_infer.errors import IntrinsicsError
-    from m23d_infer.io.readers import read_camera, read_cloud, read_depth, read_image, read_pose
+    from m23d_infer.io.readers import read_camera, read_cloud, read_cloud_colors, read_depth, read_image, read_pose
 
     dist = _parse_distortion(distortion)
     if overlay is not None:
@@ -164,8 +169,13 @@ def register(
         raise fail(f"{flag} steers the search of the cloud's frame: add --search")
     if depth_pose and depth is None:
         raise fail("--depth-pose registers the image's depth to the cloud: add --depth DEPTH.png")
-    if depth_pose and search:
-        raise fail("--depth-pose finds the cloud's frame by itself: drop --search")
+    if (depth_pose or color_pose) and search:
+        raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
+    if depth_pose and color_pose:
+        raise fail("choose one of --depth-pose and --color-pose")
+    colors = read_cloud_colors(cloud) if color_pose else None
+    if color_pose and colors is None:
+        raise fail(f"--color-pose needs a coloured cloud, and {cloud} has no colours (a PLY with red/green/blue)")
     if search and init_pose is not None:
         raise fail("--search and --init-pose do not go together: a prior already says where the camera is")
     T_init = read_pose(init_pose) if init_pose is not None else None
@@ -177,6 +187,8 @@ def register(
     found = {"search": True, "up": up, "time_budget_s": time_budget} if search else {"T_init": T_init}
     if depth_pose:
         found["depth_pose"] = True
+    if color_pose:
+        found.update(color_pose=True, cloud_colors=colors)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
         result = registrar.register(img, pts, K, depth=dep, dist=dist, **found)
@@ -292,6 +304,7 @@ def _summary(meta, path: Path) -> str:
     rows.append(
         ("rgb-d rule", f"depth_min_fitness={m.depth_min_fitness:g}, depth_min_stability={m.depth_min_stability:g}")
     )
+    rows.append(("colour rule", f"color_min_inliers={m.color_min_inliers}"))
     exp = prov.get("export")
     if isinstance(exp, dict):
         rows.append(

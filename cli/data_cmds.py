@@ -230,6 +230,27 @@ def own_depth(
         typer.echo(f"wrote {path}: {len(read_metadata(path))} pairs")
 
 
+@data_app.command("colors", short_help="Colour the fragments of real splits (for --color-pose).")
+@user_errors
+def colors(
+    root: Path = typer.Argument(..., help="A prepared real data root (holding metadata/<split>.pkl)."),
+    split: list[str] = typer.Option(["val"], "--split", help="Split(s) whose fragments to colour (repeatable)."),
+    raw: Optional[Path] = typer.Option(
+        None, "--raw", help="The 7-Scenes layout the pairs were prepared from (default: ROOT/raw).", show_default=False
+    ),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Colour every fragment of the splits from its block's frames, never from a frame a split shows as an image
+    (or its neighbours): <cloud>.colors.npy beside each cloud, read by m23d eval --color-pose."""
+    from m23d.data.fragment_colors import build_fragment_colors
+
+    info = build_fragment_colors(root, list(split), raw, progress=not quiet)
+    typer.echo(
+        f"coloured {info['fragments']} fragments ({100 * info['coloured_fraction']:.1f} % of their points; "
+        f"{info['excluded_frames']} frames left out as images or their neighbours)"
+    )
+
+
 @data_app.command("sample", short_help="Render the bundled sample pair.")
 @user_errors
 def sample(

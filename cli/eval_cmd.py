@@ -34,6 +34,11 @@ def eval_command(
     depth_pose: bool = typer.Option(
         False, "--depth-pose", help="The RGB-D pose: register the image's depth to the cloud (implies --depth)."
     ),
+    color_pose: bool = typer.Option(
+        False,
+        "--color-pose",
+        help="The colour pose: match the image to renderings of the coloured cloud (colours from m23d data colors).",
+    ),
     root: Optional[Path] = typer.Option(None, "--root", help="Data root (default: next to the metadata)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N pairs."),
     every: int = typer.Option(1, "--every", help="Only every K-th pair (an even subsample of all scenes)."),
@@ -72,8 +77,12 @@ def eval_command(
         prior_translation_m=prior_translation_m,
         flags={"search": search, "up_known": up_known},
     )
-    if depth_pose and search:
-        raise fail("--depth-pose finds the cloud's frame by itself: drop --search")
+    if (depth_pose or color_pose) and search:
+        raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
+    if depth_pose and color_pose:
+        raise fail("choose one of --depth-pose and --color-pose")
+    if color_pose and (workers is not None or address is not None):
+        raise fail("--color-pose runs in this process: drop --workers/--address")
     from m23d_infer.dataset import check_files, metadata_root, read_metadata, subsample
     from m23d_infer.evaluate import evaluate
 
@@ -100,7 +109,13 @@ def eval_command(
         with make_engine(model, threads, 0, workers, address, depth_pose) as engine:
             report = evaluate_batch(metadata, engine, depth_pose=depth_pose, **options)
     else:
-        report = evaluate(metadata, Registrar(model=model, num_threads=threads), depth_pose=depth_pose, **options)
+        report = evaluate(
+            metadata,
+            Registrar(model=model, num_threads=threads),
+            depth_pose=depth_pose,
+            color_pose=color_pose,
+            **options,
+        )
     if chosen.name != "near":
         sizes = ", ".join(f"{k} {v}" for k, v in chosen.to_dict().items() if k != "name")
         typer.echo(f"protocol {chosen.name}: {sizes}")

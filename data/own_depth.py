@@ -47,7 +47,7 @@ def own_depth_cloud(depth_m: np.ndarray, K: np.ndarray, T_cam_from_cloud: np.nda
     return from_frame(np.asarray(T_cam_from_cloud, np.float64), cam).astype(np.float32)
 
 
-def _frames(seq: Path) -> list[tuple[int, Path, Path, Path]]:
+def sequence_frames(seq: Path) -> list[tuple[int, Path, Path, Path]]:
     """(frame number, colour, depth, pose) of every frame of a sequence folder with all three files."""
     out = []
     for pose in sorted(seq.glob("frame-*.pose.txt")):
@@ -80,7 +80,7 @@ def build_own_depth(
         if not seqs:
             raise DataError(f"no frames of {scene} under {raw / scene} (m23d data real keeps them unless --drop-raw)")
         for seq in seqs:
-            frames = _frames(seq)
+            frames = sequence_frames(seq)
             poses = [np.loadtxt(f[3]).reshape(4, 4) for f in frames]
             for i, (number, color, depth_file, _) in enumerate(frames):
                 ref = (i // cfg.frames_per_fragment) * cfg.frames_per_fragment

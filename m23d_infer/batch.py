@@ -82,6 +82,8 @@ REGISTER_KEYS = (
     "depth_fitness",
     "depth_rmse_m",
     "depth_stability",
+    "color_inliers",
+    "color_matches",
 )
 
 
@@ -382,6 +384,8 @@ def error_record(item_id: str, exc: BaseException) -> dict:
         "depth_fitness": None,
         "depth_rmse_m": None,
         "depth_stability": None,
+        "color_inliers": None,
+        "color_matches": None,
         "error": message,
         "warnings": [],
     }

@@ -168,6 +168,24 @@ class MatchingConfig:
     depth_icp_distance_m: float = 0.05
     depth_min_fitness: float = 0.65  # the rule chosen on val (bench/results/depth_pose_calibration.json)
     depth_min_stability: float = 0.004
+    # Colour pose (Registrar.register(..., cloud_colors=C, color_pose=True), m23d_infer.postprocess.color_pose):
+    # the coloured cloud rendered from start views (the camera turned about its x and y axes every
+    # color_search_step_deg within color_search_limit_deg; color_search_points of the cloud,
+    # color_search_width_px wide, color_search_keypoints XFeat keypoints), the color_starts best re-rendered
+    # color_rounds times at color_width_px with color_keypoints; mutual matches of cosine >= color_min_cosine,
+    # PnP inliers within color_reprojection_px (at color_width_px); accepted with color_min_inliers inliers.
+    color_search_limit_deg: float = 90.0
+    color_search_step_deg: float = 30.0
+    color_search_points: int = 30000  # 0 = all
+    color_search_width_px: int = 160
+    color_search_keypoints: int = 512
+    color_width_px: int = 320
+    color_keypoints: int = 1024
+    color_starts: int = 2
+    color_rounds: int = 2
+    color_min_cosine: float = 0.82
+    color_reprojection_px: float = 3.0
+    color_min_inliers: int = 15  # the rule chosen on val (bench/results/color_pose_calibration.json)
 
     def __post_init__(self) -> None:
         _check_matching(self)
@@ -207,6 +225,18 @@ _MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "depth_icp_distance_m": (0.0, float("inf"), False, False),
     "depth_min_fitness": (0.0, 1.0, True, True),
     "depth_min_stability": (0.0, 1.0, True, True),
+    "color_search_limit_deg": (0.0, 180.0, True, True),
+    "color_search_step_deg": (0.0, 180.0, False, True),
+    "color_search_points": (0, float("inf"), True, False),
+    "color_search_width_px": (8, float("inf"), True, False),
+    "color_search_keypoints": (1, float("inf"), True, False),
+    "color_width_px": (8, float("inf"), True, False),
+    "color_keypoints": (1, float("inf"), True, False),
+    "color_starts": (0, float("inf"), True, False),
+    "color_rounds": (1, float("inf"), True, False),
+    "color_min_cosine": (-1.0, 1.0, True, True),
+    "color_reprojection_px": (0.0, float("inf"), False, False),
+    "color_min_inliers": (0, float("inf"), True, False),
 }
 
 

@@ -67,6 +67,8 @@ class Pair:
         T_cam_from_cloud: (4, 4) float64 ground truth, x_cam = R p + t.
         scene_name, image_file, cloud_file: from the metadata entry.
         overlap: from the metadata entry.
+        cloud_colors: (N, 4) uint8 RGBA of the cloud's points (alpha 0: no colour) when ``<cloud>.colors.npy``
+            lies beside the cloud (``m23d data colors``), else None.
     """
 
     image: np.ndarray
@@ -78,6 +80,7 @@ class Pair:
     image_file: str
     cloud_file: str
     overlap: float
+    cloud_colors: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- atomic writes
@@ -265,6 +268,16 @@ def check_files(entries: Iterable[dict], root: str | os.PathLike) -> None:
             seen.add(f)
 
 
+#: Colours of a cloud ``X.npy`` live beside it as ``X.colors.npy`` ((N, 4) uint8 RGBA; ``m23d data colors``).
+COLORS_SUFFIX = ".colors.npy"
+
+
+def colors_path(cloud_file: str | os.PathLike) -> Path:
+    """Where the colours of the cloud ``cloud_file`` live (``COLORS_SUFFIX``)."""
+    p = Path(cloud_file)
+    return p.with_name(p.name[: -len(p.suffix)] + COLORS_SUFFIX)
+
+
 def load_pair(entry: dict, root: str | os.PathLike, intrinsics_cache: dict | None = None) -> Pair:
     """Load one metadata entry's image, depth, cloud, K and ground-truth pose.
 
@@ -297,6 +310,12 @@ def load_pair(entry: dict, root: str | os.PathLike, intrinsics_cache: dict | Non
             f"{entry['image_file']} is {image.shape[1]}x{image.shape[0]}"
         )
     cloud = read_cloud(root / entry["cloud_file"])
+    colors_file = colors_path(root / entry["cloud_file"])
+    colors = None
+    if colors_file.is_file():
+        colors = np.load(colors_file)
+        if colors.shape != (len(cloud), 4) or colors.dtype != np.uint8:
+            raise DataError(f"{colors_file}: expected ({len(cloud)}, 4) uint8 RGBA, got {colors.shape} {colors.dtype}")
     return Pair(
         image=image,
         depth=depth,
@@ -307,4 +326,5 @@ def load_pair(entry: dict, root: str | os.PathLike, intrinsics_cache: dict | Non
         image_file=entry["image_file"],
         cloud_file=entry["cloud_file"],
         overlap=float(entry["overlap"]),
+        cloud_colors=colors,
     )

@@ -108,6 +108,7 @@ class EvalReport:
     model: dict[str, Any] = field(default_factory=dict)  # the model file and its provenance, when known
     protocol: dict[str, Any] = field(default_factory=lambda: {"name": "near"})  # EvalProtocol.to_dict()
     depth_pose: bool = False  # the registrar's RGB-D pose (register(..., depth_pose=True))
+    color_pose: bool = False  # the registrar's colour pose (register(..., cloud_colors=C, color_pose=True))
 
     def table(self) -> str:
         """The per-scene table in the layout of the paper's Tables I-II: one column per
@@ -124,6 +125,7 @@ class EvalReport:
             "metadata": self.metadata,
             "use_depth": self.use_depth,
             "depth_pose": self.depth_pose,
+            "color_pose": self.color_pose,
             "protocol": self.protocol,
             "model": self.model,
             "metric_config": self.metric_config.to_dict(),
@@ -223,6 +225,7 @@ def evaluate(
     out_pairs: bool = True,
     protocol: EvalProtocol | None = None,
     depth_pose: bool = False,
+    color_pose: bool = False,
 ) -> EvalReport:
     """Register every pair of a split and compute IR / FMR / RR / RRE / RTE.
 
@@ -241,10 +244,12 @@ def evaluate(
         protocol: ``near`` (None, the default: the pairs as stored), ``any`` or ``prior``; see the module
             docstring and :mod:`m23d_infer.protocols`.
         depth_pose: the registrar's RGB-D pose, ``register(..., depth=..., depth_pose=True)`` (implies ``use_depth``).
+        color_pose: the registrar's colour pose, ``register(..., cloud_colors=..., color_pose=True)``, with the
+            colours ``m23d data colors`` wrote beside the split's clouds.
 
     Raises:
         DataError: the metadata is invalid, or refers to a missing file (the first one is named;
-            all files are checked before the first registration).
+            all files are checked before the first registration), or with ``color_pose`` a cloud has no colours.
         InputFileError: ``out_json`` cannot be written (checked before the first registration too).
     """
     t0 = time.perf_counter()
@@ -257,6 +262,12 @@ def evaluate(
     with progress_bar(total=len(entries), desc="eval", unit="pair", enabled=progress) as bar:
         for i, e in enumerate(entries):
             pair = load_pair(e, root, k_cache)
+            if color_pose:
+                if pair.cloud_colors is None:
+                    raise DataError(
+                        f"{pair.cloud_file} has no colours beside it: run `m23d data colors ROOT --split SPLIT`"
+                    )
+                extra = {"color_pose": True, "cloud_colors": pair.cloud_colors}
             case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
             t = time.perf_counter()
             reason = ""
@@ -321,6 +332,7 @@ def evaluate(
         model=model_record(registrar),
         protocol=protocol.to_dict(),
         depth_pose=depth_pose,
+        color_pose=color_pose,
     )
     if out_json is not None:
         report.write_json(out_json, pairs=out_pairs)

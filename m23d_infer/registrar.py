@@ -12,19 +12,22 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
+from m23d_infer.feature_graph import FeatureGraph
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
 from m23d_infer.hypotheses import IMAGE_UP, parse_up, pose_hypotheses
+from m23d_infer.postprocess.color_pose import ColorPose, color_pose
 from m23d_infer.postprocess.depth_pose import depth_points, depth_pose
 from m23d_infer.postprocess.matching import coarse_match, fine_match
 from m23d_infer.postprocess.pnp import PnPResult, reprojection_errors, required_correspondences, solve_pnp
 from m23d_infer.postprocess.refine import refine_pose
-from m23d_infer.preprocess.image import prepare_image, resize_depth
+from m23d_infer.preprocess.image import prepare_image, resize_depth, rgb_image
 from m23d_infer.preprocess.patches import image_node_valid, image_patches, partition_points
 from m23d_infer.preprocess.pyramid import build_point_pyramid, voxel_downsample
 from m23d_infer.preprocess.validate import (
     check_cloud_extent,
     check_point_spacing,
     validate_cloud,
+    validate_colors,
     validate_distortion,
 )
 from m23d_infer.prior import check_prior, from_frame, frustum_mask, pose_difference, to_frame
@@ -43,6 +46,8 @@ RECENTRE_ABOVE = 1000.0
 #: ``Registration.confidence`` = inliers / (inliers + this): 0.5 at 30 inliers, 0.77 at 100. A fixed scale,
 #: apart from the acceptance rule, whose ``min_inliers`` a calibration may set to anything down to 0.
 CONFIDENCE_HALF_INLIERS = 30
+#: Fewest coloured points ``register(color_pose=True)`` accepts.
+MIN_COLORED_POINTS = 100
 
 
 def inlier_coverage(pixels: np.ndarray, inliers: np.ndarray, image_hw: tuple[int, int], grid: int) -> float:
@@ -123,6 +128,8 @@ class Registrar:
             raise ConfigError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
         self.model_path = Path(model)
         self.graph = MatcherGraph(self.model_path, providers=providers, num_threads=num_threads)
+        self.num_threads = num_threads
+        self._features: FeatureGraph | None = None  # the colour pose's XFeat graph, loaded on first use
         self.info = self.graph.info
         self.config = self.info.config
         self.seed = int(seed)
@@ -143,6 +150,8 @@ class Registrar:
         camera_up=None,
         time_budget_s: float | None = None,
         depth_pose: bool = False,
+        cloud_colors: np.ndarray | None = None,
+        color_pose: bool = False,
     ) -> Registration:
         """Estimate the pose of the camera that took ``image`` relative to ``cloud``.
 
@@ -183,6 +192,16 @@ class Registrar:
                 ``confidence`` the fitness, ``inliers`` the image matches
                 within ``pnp_reprojection_px`` of the pose, ``pose_source`` which start won. It needs no frame
                 search (not combined with ``search``) and takes a prior as usual.
+            cloud_colors: (N, 3) RGB or (N, 4) RGBA colours of the cloud's rows, uint8 (or floats in [0, 1]);
+                alpha 0 marks a point without a colour. Used by ``color_pose`` only.
+            color_pose: a photo against a coloured cloud (needs ``cloud_colors``): the cloud is rendered from
+                start views and the image matched to each rendering with XFeat keypoints
+                (:mod:`m23d_infer.postprocess.color_pose`; the image model's pose is one more start). The
+                start views turn the camera about its own axes, up to ``MatchingConfig.color_search_limit_deg``,
+                from the cloud's frame or the prior's camera; ``success`` is then the colour pose's PnP inliers
+                against ``color_min_inliers``, ``pose_source`` "color" or "image+color", ``color_inliers`` and
+                ``color_matches`` its support, and ``pixels``/``points``/``inliers`` its image-to-cloud matches (not
+                the image model's). Not combined with ``search`` or ``depth_pose``.
 
         Returns:
             Registration with ``T_cam_from_cloud`` (x_cam = R p + t) and ``success``/``reason``.
@@ -196,15 +215,21 @@ class Registrar:
         """
         if depth_pose and depth is None:
             raise ConfigError("depth_pose registers the image's depth to the cloud: pass depth (H, W, metres)")
-        if search:
+        if color_pose:
+            if cloud_colors is None:
+                raise ConfigError("color_pose renders the cloud in its colours: pass cloud_colors (N, 3)")
             if depth_pose:
-                raise ConfigError("depth_pose finds the cloud's frame by itself: drop search")
+                raise ConfigError("choose one of depth_pose and color_pose")
+        if search:
+            if depth_pose or color_pose:
+                raise ConfigError("depth_pose and color_pose find the cloud's frame by themselves: drop search")
             if T_init is not None:
                 raise ConfigError("search and T_init do not go together: a prior already says where the camera is")
             return self._register_search(image, cloud, K, depth, dist, up, camera_up, time_budget_s)
         if up is not None or camera_up is not None or time_budget_s is not None:
             raise ConfigError("up, camera_up and time_budget_s only apply with search=True")
         cfg = self.config
+        colored = self._colored_cloud(cloud, cloud_colors) if color_pose else None
         prior = None if T_init is None else check_prior(T_init)
         prior_fields: dict = {}  # the Registration's prior_* fields (none without a prior)
         timer = _Timer()
@@ -284,24 +309,85 @@ class Registrar:
                 deg, metres = pose_difference(T, prior)
                 prior_fields.update(moved_from_prior_deg=deg, moved_from_prior_m=metres)
             points_out = from_frame(prior, points_out)
+        color_fields: dict = {}
+        scores = np.asarray(fine.scores, dtype=np.float32)
+        if color_pose:
+            with timer("color"):
+                T_image = T if pnp.success else None
+                cp, success, reason, color_fields = self._color_pose(image, K, colored, prior, T_image)
+            T = cp.T_cam_from_cloud
+            if cp.found:  # the correspondences reported are the colour pose's
+                pixels, points_out, scores, inliers = cp.pixels, cp.points, cp.scores, cp.inliers
+                coverage = inlier_coverage(pixels, inliers, prepared.original_hw, cfg.matching.coverage_grid)
+            pnp = replace(pnp, success=cp.found)
         t = self._timings(timer, total_start)
         return Registration(
             T_cam_from_cloud=T,
             pixels=pixels,
             points=np.asarray(points_out, dtype=np.float64),
-            scores=np.asarray(fine.scores, dtype=np.float32),
+            scores=scores,
             inliers=inliers,
             success=success,
             reason="" if success else (reason or "pose rejected"),
             pose_found=bool(pnp.success and np.isfinite(T).all()),
-            confidence=(depth_fields["depth_fitness"] if depth_pose else self._confidence(inliers)) if success else 0.0,
+            confidence=self._confidence_of(depth_fields, color_fields, inliers) if success else 0.0,
             inlier_coverage=coverage,
             timings=t,
             **prior_fields,
             **depth_fields,
+            **color_fields,
         )
 
     # ---- helpers ----
+    def _colored_cloud(self, cloud, colors) -> tuple[np.ndarray, np.ndarray]:
+        """The colour pose's cloud: (M, 3) float64 points with their (M, 3) uint8 colours: the rows with finite
+        coordinates (as ``validate_cloud`` keeps them) and a colour (alpha > 0)."""
+        pts = np.asarray(cloud)
+        cols, known = validate_colors(colors, len(pts) if pts.ndim == 2 else -1)
+        validate_cloud(cloud, dtype=np.float64)  # the cloud's own checks and messages first
+        keep = known & np.isfinite(pts[:, :3].astype(np.float64)).all(axis=1)
+        if keep.sum() < MIN_COLORED_POINTS:
+            raise InputShapeError(
+                f"only {int(keep.sum())} points have a colour (at least {MIN_COLORED_POINTS} are needed for color_pose)"
+            )
+        return np.ascontiguousarray(pts[keep, :3], dtype=np.float64), cols[keep]
+
+    def _color_pose(self, image, K, colored, prior, T_image) -> tuple[ColorPose, bool, str, dict]:
+        """``register(color_pose=True)`` in the cloud's own frame -> (colour pose, accepted, reason, fields)."""
+        m = self.config.matching
+        if self._features is None:
+            self._features = FeatureGraph(num_threads=self.num_threads)
+        points, colors = colored
+        starts = {} if T_image is None else {"image": T_image}
+        cp = color_pose(
+            rgb_image(image), np.asarray(K, np.float64), points, colors, m, self._features, prior, starts, self.seed
+        )
+        fields = {
+            "pose_source": "image+color" if cp.start == "image" else "color",
+            "color_inliers": int(cp.num_inliers),
+            "color_matches": int(cp.num_matches),
+        }
+        if not cp.found:
+            return cp, False, cp.reason, fields
+        if cp.num_inliers < m.color_min_inliers:
+            reason = (
+                f"only {cp.num_inliers} of {cp.num_matches} image-to-rendering matches fit the colour pose "
+                f"(color_min_inliers {m.color_min_inliers}): the image and the coloured cloud do not seem to show "
+                "the same view"
+            )
+            return cp, False, reason, fields
+        return cp, True, "", fields
+
+    def _confidence_of(self, depth_fields: dict, color_fields: dict, inliers: np.ndarray) -> float:
+        """Registration.confidence: the depth fitness (depth_pose), the colour pose's inliers on the image
+        model's scale (color_pose), or the image model's inliers."""
+        if depth_fields:
+            return depth_fields["depth_fitness"]
+        if color_fields:
+            n = float(color_fields["color_inliers"])
+            return n / (n + CONFIDENCE_HALF_INLIERS)
+        return self._confidence(inliers)
+
     def _register_search(self, image, cloud, K, depth, dist, up, camera_up, time_budget_s) -> Registration:
         """``register(search=True)``: every guess of the cloud's frame, the best supported pose."""
         m = self.config.matching

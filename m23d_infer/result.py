@@ -10,7 +10,7 @@ import numpy as np
 #: The timed stages of ``Registrar.register``; ``Registration.timings`` also has their sums
 #: "preprocess" and "postprocess", "graph" and "total".
 PREPROCESS_STAGES = ("image", "voxel", "pyramid", "partition")
-POSTPROCESS_STAGES = ("coarse", "fine", "pnp", "refine", "depth")
+POSTPROCESS_STAGES = ("coarse", "fine", "pnp", "refine", "depth", "color")
 
 
 @dataclass
@@ -32,7 +32,7 @@ class Registration:
         reason: why registration failed ("" on success).
         confidence: in [0, 1), inliers / (inliers + ``registrar.CONFIDENCE_HALF_INLIERS`` (30)); 0 when
             ``success`` is False. A score of support, not a probability of being right. With ``depth_pose``: the
-            depth fitness (in [0, 1]).
+            depth fitness (in [0, 1]); with ``color_pose``: the colour pose's inliers on the same scale.
         inlier_coverage: in [0, 1], the fraction of the cells of a ``coverage_grid`` x ``coverage_grid``
             grid over the image that hold at least one inlier (MatchingConfig).
         timings: seconds per stage (``PREPROCESS_STAGES``, ``graph``, ``POSTPROCESS_STAGES``), their
@@ -43,11 +43,14 @@ class Registration:
             ``R R_init^T`` (degrees) and the distance between the two camera centres (m); None when no pose
             was found. Both are independent of the cloud's frame.
         pose_source: "image" (the image model's pose), or with ``register(..., depth_pose=True)`` "depth" (the
-            depth-to-cloud RANSAC's start won the ICP) or "image+depth" (the image pose's did).
+            depth-to-cloud RANSAC's start won the ICP) or "image+depth" (the image pose's did), or with
+            ``color_pose=True`` "color" (a rendered view's) or "image+color" (the image pose, re-rendered, won).
         depth_fitness, depth_rmse_m: with ``depth_pose``, the fraction of the depth points within
             ``depth_icp_distance_m`` of the cloud under the pose and their RMS distance (m); None otherwise.
         depth_stability: with ``depth_pose``, how well the matched surface pins the pose, in [0, 1] (0: it can
             slide along it, as along one wall); None otherwise.
+        color_inliers, color_matches: with ``color_pose``, the PnP inliers of the colour pose and the
+            image-to-rendering matches behind them (at ``MatchingConfig.color_width_px``); None otherwise.
         search_tried, search_best: with ``register(..., search=True)``, how many guesses of the cloud's frame
             were registered and the index of the one kept (``m23d_infer.hypotheses``); None without search.
     """
@@ -73,6 +76,8 @@ class Registration:
     depth_fitness: float | None = None
     depth_rmse_m: float | None = None
     depth_stability: float | None = None
+    color_inliers: int | None = None
+    color_matches: int | None = None
 
     @property
     def R(self) -> np.ndarray:
@@ -112,6 +117,8 @@ class Registration:
             "depth_fitness": _float_or_none(self.depth_fitness),
             "depth_rmse_m": _float_or_none(self.depth_rmse_m),
             "depth_stability": _float_or_none(self.depth_stability),
+            "color_inliers": self.color_inliers,
+            "color_matches": self.color_matches,
         }
 
 

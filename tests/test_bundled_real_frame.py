@@ -4,7 +4,9 @@ a room and a camera never trained on) with the right pose.
 The pair is built here from ``../shared/realdata`` exactly as ``m23d data real`` builds the real val split (its
 first 50 converted frames: two fragments of 25 frames with five images each), and the one with the largest
 overlap is registered through the public API, from the image alone and, as an RGB-D camera would, with its depth
-(``depth_pose``). Skips without ``../shared`` (a user's checkout has none).
+(``depth_pose``). The colour pose (``color_pose``) registers the photo alone against a fragment of *other* frames
+coloured by ``m23d data colors`` (no image of the split colours any fragment). Skips without ``../shared`` (a user's
+checkout has none).
 """
 
 from __future__ import annotations
@@ -33,14 +35,38 @@ def test_rgbd_pose_registers_a_real_val_frame(real_val_pair):
     _register_right(real_val_pair, {"depth_pose": True})
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="a near miss: the colour pose is 3-4 deg (RMSE 0.19 m) off the ground truth on this pair, as on most "
+    "pairs of the sequence's first 50 frames (docs/BENCHMARKS.md, Photos and coloured clouds); a real val photo "
+    "it registers right is examples/tum-color (tests/test_readme.py). Strict: the marker goes once it passes",
+)
+def test_color_pose_registers_a_real_val_photo_without_depth(real_val_root):
+    from m23d.data.fragment_colors import build_fragment_colors
+    from m23d_infer.dataset import load_pair, read_metadata
+
+    build_fragment_colors(real_val_root, ["val"], progress=False)
+    entries = read_metadata(real_val_root / "metadata" / "val.pkl")
+    outside = [e for e in entries if not e["fragment_frames"][0] <= e["image_frame"] <= e["fragment_frames"][1]]
+    entry = max(outside, key=lambda e: e["overlap"])  # a photo of another moment than the fragment's frames
+    pair = load_pair(entry, real_val_root)
+    _register_right((entry, pair), {"cloud_colors": pair.cloud_colors, "color_pose": True})
+
+
 @pytest.fixture(scope="module")
-def real_val_pair(tmp_path_factory):
+def real_val_root(tmp_path_factory):
     from m23d.data.realdata import RealDataConfig, build_real
-    from m23d_infer.dataset import load_pair, metadata_root, read_metadata
 
     root = tmp_path_factory.mktemp("real")
     build_real(SHARED, root, RealDataConfig(max_frames=50, val_kitchen=False), progress=False)
-    pkl = root / "metadata" / "val.pkl"
+    return root
+
+
+@pytest.fixture(scope="module")
+def real_val_pair(real_val_root):
+    from m23d_infer.dataset import load_pair, metadata_root, read_metadata
+
+    pkl = real_val_root / "metadata" / "val.pkl"
     entry = max(read_metadata(pkl), key=lambda e: e["overlap"])
     return entry, load_pair(entry, metadata_root(pkl))
 

@@ -57,6 +57,24 @@ def test_rgbd_command_registers_the_sample_with_its_depth():
     assert result["success"] and result["pose_source"] != "image" and result["depth_fitness"] > 0
 
 
+def test_color_command_registers_the_real_photo_right():
+    import numpy as np
+
+    from m23d_infer.io.readers import read_cloud
+    from m23d_infer.metrics import MetricConfig, rmse
+
+    command = _code_block("Photos and coloured clouds", "bash")
+    assert command.startswith("m23d register ") and "--color-pose" in command
+    res = subprocess.run(["bash", "-c", command], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    result = json.loads(res.stdout)
+    assert result["success"] and result["pose_source"] in ("color", "image+color")
+    example = ROOT / "examples" / "tum-color"
+    T = np.array(result["T_cam_from_cloud"])
+    error = rmse(read_cloud(example / "cloud.ply"), T, np.loadtxt(example / "gt_pose.txt"))
+    assert error < MetricConfig.rmse_threshold
+
+
 def test_python_example_runs_with_the_bundled_model():
     code = _code_block("Python API", "python")
     assert "Registrar()" in code

@@ -213,6 +213,42 @@ def read_cloud(path) -> np.ndarray:
     return np.ascontiguousarray(pts[:, :3], dtype=np.float64)
 
 
+def read_cloud_colors(path) -> np.ndarray | None:
+    """The per-point colours of a cloud file, as (N, 3) uint8 RGB in the rows of :func:`read_cloud`, or None when
+    the file carries none: .ply/.pcd colours (Open3D), columns 4-6 of .npy/.xyz/.txt (0-255, or all in [0, 1]).
+
+    Raises:
+        InputFileError: the file cannot be read, or its colour columns are out of range.
+    """
+    from m23d_infer.errors import InputShapeError
+    from m23d_infer.preprocess.validate import validate_colors
+
+    p = _check_file(path, CLOUD_EXTENSIONS)
+    ext = p.suffix.lower()
+    if ext in (".ply", ".pcd"):
+        import open3d as o3d
+
+        _check_cloud_header(p)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            pc = o3d.io.read_point_cloud(str(p), format="auto")
+        if not pc.has_colors():
+            return None
+        cols = np.asarray(pc.colors)
+    else:
+        arr = _load_npy(p) if ext == ".npy" else _load_text(p)
+        if arr.ndim != 2 or arr.shape[1] < 6:
+            return None
+        cols = arr[:, 3:6]
+        if np.issubdtype(cols.dtype, np.floating) and np.isfinite(cols).all() and cols.max() > 1:
+            cols = np.rint(cols)  # a text or float array holds 0-255 colours as floats
+            if cols.min() >= 0 and cols.max() <= 255:
+                cols = cols.astype(np.uint8)
+    try:
+        return validate_colors(cols, -1)[0]
+    except InputShapeError as exc:
+        raise InputFileError(f"{p}: {exc}") from None
+
+
 _PLY_SIZES = {
     "char": 1,
     "uchar": 1,

@@ -24,6 +24,7 @@ __all__ = [
     "PreparedImage",
     "prepare_image",
     "to_float_image",
+    "rgb_image",
     "scale_intrinsics",
     "resize_depth",
     "validate_intrinsics",
@@ -110,6 +111,14 @@ def to_float_image(image) -> np.ndarray:
     else:
         raise InputShapeError(f"unsupported image dtype {img.dtype}; use uint8, uint16 or float in [0, 1]")
     return np.ascontiguousarray(out)
+
+
+def rgb_image(image) -> np.ndarray:
+    """Any image :func:`to_float_image` accepts -> (H, W, 3) uint8 RGB at its own size (grey repeated)."""
+    img = to_float_image(image)
+    if img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:

@@ -16,6 +16,7 @@ from m23d_infer.errors import InputShapeError, IntrinsicsError
 __all__ = [
     "validate_intrinsics",
     "validate_cloud",
+    "validate_colors",
     "validate_distortion",
     "check_cloud_extent",
     "check_point_spacing",
@@ -89,6 +90,45 @@ def validate_intrinsics(K, image_hw: tuple[int, int], margin: float = PRINCIPAL_
             "another resolution? Scale K to this image"
         )
     return k
+
+
+def validate_colors(colors, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Check per-point colours -> ((N, 3) uint8 RGB, (N,) bool: the point has a colour).
+
+    ``colors``: (N, 3) RGB or (N, 4) RGBA, uint8 0-255 or floats in [0, 1] (as Open3D stores them); alpha 0 marks
+    a point without a colour (e.g. one no camera saw). ``num_points``: the cloud's row count N (-1: not known).
+
+    Raises:
+        InputShapeError: None, not (N, 3|4), a row count other than the cloud's, non-finite, or out of range.
+    """
+    if colors is None:
+        raise InputShapeError("the cloud's colours are None; pass (N, 3) uint8 RGB, one row per point")
+    try:
+        c = np.asarray(colors)
+    except (TypeError, ValueError) as exc:
+        raise InputShapeError(f"the cloud's colours are not an array: {exc}") from None
+    if c.ndim != 2 or c.shape[1] not in (3, 4):
+        raise InputShapeError(f"the cloud's colours must be (N, 3) RGB or (N, 4) RGBA, got shape {c.shape}")
+    if num_points >= 0 and len(c) != num_points:
+        raise InputShapeError(f"{len(c)} colours for {num_points} points: pass one colour per point, in the same order")
+    if c.dtype != np.uint8:
+        if not np.issubdtype(c.dtype, np.number) or np.issubdtype(c.dtype, np.complexfloating):
+            raise InputShapeError(f"the cloud's colours must be numbers, got dtype {c.dtype}")
+        f = c.astype(np.float64)
+        if not np.isfinite(f).all():
+            raise InputShapeError("the cloud's colours contain NaN or Inf")
+        if np.issubdtype(c.dtype, np.floating):
+            if f.min() < 0 or f.max() > 1:
+                raise InputShapeError(
+                    f"float colours must be in [0, 1], got [{f.min():g}, {f.max():g}]"
+                    + ("; divide by 255 or pass uint8" if f.max() <= 255 else "")
+                )
+            f = f * 255.0
+        elif f.min() < 0 or f.max() > 255:
+            raise InputShapeError(f"integer colours must be in 0-255, got [{f.min():g}, {f.max():g}]")
+        c = np.clip(np.rint(f), 0, 255).astype(np.uint8)
+    known = c[:, 3] > 0 if c.shape[1] == 4 else np.ones(len(c), bool)
+    return np.ascontiguousarray(c[:, :3]), known
 
 
 def validate_cloud(

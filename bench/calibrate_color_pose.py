@@ -1,0 +1,206 @@
+"""Calibrate the colour pose's acceptance rule (``MatchingConfig.color_min_inliers``) and measure it.
+
+    python bench/calibrate_color_pose.py --val kitchen-val=datasets/real/metadata/val_kitchen.pkl:1 \\
+        --val kitchen-train=datasets/real/metadata/train.pkl:5 --test tum=datasets/real/metadata/val.pkl:3 \\
+        --max-wrong 1 --records bench/results/color_pose_calibration.json
+    python bench/calibrate_color_pose.py --from-records bench/results/color_pose_calibration.json --max-wrong 1
+    python bench/calibrate_color_pose.py --val ... --set color_width_px=640    # other MatchingConfig settings
+
+Every pair of each ``NAME=METADATA:EVERY`` subset (clouds coloured by ``m23d data colors``) is registered with
+``Registrar.register(..., cloud_colors=..., color_pose=True)`` (the bundled model unless ``--model``), once as
+stored and once *mismatched*: the image against the cloud of a pair of another room (:func:`room`), drawn from all
+the subsets given (seeded), for which any pose is wrong. A record keeps the colour pose's PnP inliers and matches,
+whether a pose was found, its RMSE against the ground truth (inf when mismatched) and the seconds.
+
+The rule accepts a pose with at least ``color_min_inliers`` inliers. On the *val* records the chosen threshold is,
+of those at which at most ``--max-false-success`` (2 %) of the mismatched pairs and at most ``--max-wrong`` (5 %) of
+the accepted poses are wrong, the one that accepts the most right poses (mean accepted RR over the subsets; then the
+lowest). The table gives, per subset, RR (right, RMSE < 0.1 m, accepted or not), accepted RR, accepted (wrong) and
+mismatched accepted, on val and on *test* under the chosen threshold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.calibrate_depth_pose import table as depth_table  # noqa: E402
+from bench.prescreen import Subset  # noqa: E402
+from m23d_infer.io.json_values import json_safe  # noqa: E402
+from m23d_infer.metrics import MetricConfig  # noqa: E402
+
+RMSE_THRESHOLD = MetricConfig.rmse_threshold
+DEFAULT_MAX_FALSE_SUCCESS = 0.02
+DEFAULT_MAX_WRONG = 0.05
+#: Thresholds tried.
+INLIER_GRID = tuple(range(0, 201, 5))
+#: Scene-name suffix of a held-out part of another scene's room (``m23d data real``: 7scenes-redkitchen-tail).
+SAME_ROOM_SUFFIX = "-tail"
+
+
+def room(scene: str) -> str:
+    """The room a scene shows: its name without ``SAME_ROOM_SUFFIX`` (a tail is the same kitchen, not a mismatch)."""
+    return scene[: -len(SAME_ROOM_SUFFIX)] if scene.endswith(SAME_ROOM_SUFFIX) else scene
+
+
+def _scene(path: str) -> str:
+    return path.replace("\\", "/").split("/")[0]
+
+
+def is_mismatch(record: dict) -> bool:
+    """A mismatched record whose image and cloud show different rooms (records of the same room are left out)."""
+    return record["kind"] == "mismatched" and room(_scene(record["image_file"])) != room(_scene(record["cloud_file"]))
+
+
+def _parse_set(items: Sequence[str]) -> dict:
+    out = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        out[key] = float(value) if "." in value else int(value)
+    return out
+
+
+def collect(subsets: Sequence[tuple[str, Subset]], model=None, settings=None, progress: bool = True) -> list[dict]:
+    """Records of every (role, subset): each pair as stored, then mismatched against another subset's cloud."""
+    from m23d_infer.dataset import load_pair, metadata_root, read_metadata, subsample
+    from m23d_infer.metrics import rmse
+    from m23d_infer.progress import progress_bar
+    from m23d_infer.registrar import Registrar
+
+    registrar = Registrar(model, num_threads=1)
+    if settings:
+        registrar.config = registrar.config.with_matching(**settings)
+    loaded = []
+    for role, sub in subsets:
+        entries = subsample(read_metadata(sub.metadata), sub.every)
+        loaded.append((role, sub, [load_pair(e, metadata_root(sub.metadata)) for e in entries]))
+    rng = np.random.default_rng(0)
+    jobs = []
+    for k, (role, sub, pairs) in enumerate(loaded):
+        for p in pairs:
+            jobs.append((role, sub.name, p, p))
+        for p in pairs:
+            others = [q for _, _, qs in loaded for q in qs if room(q.scene_name) != room(p.scene_name)]
+            if others:
+                jobs.append((role, sub.name, p, others[int(rng.integers(len(others)))]))
+    out = []
+    with progress_bar(total=len(jobs), desc="colour pose", unit="pair", enabled=progress) as bar:
+        for role, name, img, cloud in jobs:
+            t = time.perf_counter()
+            reg = registrar.register(img.image, cloud.cloud, img.K, cloud_colors=cloud.cloud_colors, color_pose=True)
+            seconds = time.perf_counter() - t
+            matched = img is cloud
+            err = (
+                rmse(cloud.cloud, reg.T_cam_from_cloud, img.T_cam_from_cloud) if matched and reg.pose_found else np.inf
+            )
+            out.append(
+                {
+                    "role": role,
+                    "subset": name,
+                    "kind": "pair" if matched else "mismatched",
+                    "image_file": img.image_file,
+                    "cloud_file": cloud.cloud_file,
+                    "found": bool(reg.pose_found),
+                    "inliers": int(reg.color_inliers or 0),
+                    "matches": int(reg.color_matches or 0),
+                    "source": reg.pose_source,
+                    "rmse": float(err),
+                    "seconds": seconds,
+                }
+            )
+            bar.update(1)
+    return out
+
+
+def summarise(records: Sequence[dict], min_inliers: int) -> dict:
+    """One subset's figures at a threshold: pairs, RR, accepted RR (fractions), accepted, wrong accepted,
+    mismatched, mismatched accepted (counts), median seconds."""
+    real = [r for r in records if r["kind"] == "pair"]
+    mism = [r for r in records if is_mismatch(r)]
+    right = np.array([r["rmse"] < RMSE_THRESHOLD for r in real], bool)
+    acc = np.array([r["found"] and r["inliers"] >= min_inliers for r in real], bool)
+    n = max(len(real), 1)
+    return {
+        "pairs": len(real),
+        "rr": float(right.sum() / n),
+        "accepted_rr": float((right & acc).sum() / n),
+        "accepted": int(acc.sum()),
+        "accepted_wrong": int((acc & ~right).sum()),
+        "mismatched": len(mism),
+        "mismatched_accepted": sum(1 for r in mism if r["found"] and r["inliers"] >= min_inliers),
+        "median_seconds": float(np.median([r["seconds"] for r in real])) if real else 0.0,
+    }
+
+
+def choose_threshold(
+    records: Sequence[dict], max_false_success: float = DEFAULT_MAX_FALSE_SUCCESS, max_wrong: float = DEFAULT_MAX_WRONG
+) -> tuple[int, bool]:
+    """(threshold, True): of ``INLIER_GRID``'s thresholds within both bounds over ``records``, the one with the
+    highest mean accepted RR over the subsets (then the lowest); (the grid's last, False) when none is."""
+    subsets = list(dict.fromkeys(r["subset"] for r in records))
+    best = None
+    for th in INLIER_GRID:
+        s = summarise(records, th)
+        if s["mismatched_accepted"] > max_false_success * max(s["mismatched"], 1):
+            continue
+        if s["accepted_wrong"] > max_wrong * max(s["accepted"], 1):
+            continue
+        rr = float(np.mean([summarise([r for r in records if r["subset"] == n], th)["accepted_rr"] for n in subsets]))
+        if best is None or rr > best[0]:
+            best = (rr, th)
+    return (best[1], True) if best is not None else (INLIER_GRID[-1], False)
+
+
+def table(records: Sequence[dict], min_inliers: int) -> str:
+    """The per-subset table (val, then test) at a threshold."""
+    return depth_table(records, min_inliers, summarise)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--model", default=None, help="m23d ONNX model (default: the bundled one)")
+    ap.add_argument("--val", action="append", default=[], metavar="NAME=METADATA:EVERY")
+    ap.add_argument("--test", action="append", default=[], metavar="NAME=METADATA:EVERY")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a MatchingConfig setting")
+    ap.add_argument("--records", default=None, help="write the records (and the result) here as JSON")
+    ap.add_argument("--from-records", default=None, help="analyse these records instead of registering")
+    ap.add_argument("--max-false-success", type=float, default=DEFAULT_MAX_FALSE_SUCCESS)
+    ap.add_argument("--max-wrong", type=float, default=DEFAULT_MAX_WRONG)
+    args = ap.parse_args(argv)
+    settings = _parse_set(args.set)
+    if args.from_records:
+        saved = json.loads(Path(args.from_records).read_text())
+        records, settings = saved["records"], saved.get("settings", {})
+    else:
+        if not args.val:
+            ap.error("give at least one --val subset (or --from-records)")
+        subsets = [("val", Subset.parse(v)) for v in args.val] + [("test", Subset.parse(v)) for v in args.test]
+        records = collect(subsets, args.model, settings)
+    val = [r for r in records if r["role"] == "val"]
+    th, met = choose_threshold(val, args.max_false_success, args.max_wrong)
+    verdict = "the best threshold within both bounds on val" if met else "NO threshold meets both bounds on val"
+    print(f"color_min_inliers = {th} ({verdict}); settings {settings or 'the defaults'}")
+    print(table(records, th))
+    if args.records and not args.from_records:
+        result = {
+            "color_min_inliers": th,
+            "met": met,
+            "max_false_success": args.max_false_success,
+            "max_wrong": args.max_wrong,
+            "settings": settings,
+            "records": records,
+        }
+        Path(args.records).write_text(json.dumps(json_safe(result), indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

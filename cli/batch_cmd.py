@@ -17,6 +17,7 @@ def make_engine(
     workers: Optional[int],
     address: Optional[str],
     depth_pose: bool = False,
+    color_pose: bool = False,
 ):
     """The engine the options ask for: sequential (neither --workers nor --address) or Ray."""
     from m23d_infer.batch import RegistrarSpec, SequentialEngine
@@ -30,6 +31,7 @@ def make_engine(
         num_threads=threads,
         seed=seed,
         depth_pose=depth_pose,
+        color_pose=color_pose,
     )
     if workers is None and address is None:
         return SequentialEngine(spec)
@@ -61,6 +63,9 @@ def register_batch_command(
     depth_pose: bool = typer.Option(
         False, "--depth-pose", help="The RGB-D pose of every pair (its depth registered to the cloud; needs --depth)."
     ),
+    color_pose: bool = typer.Option(
+        False, "--color-pose", help="The colour pose of every pair (each cloud must be a coloured PLY)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Register every pair of MANIFEST, streaming one JSON line per pair to --out (the keys of `register --json`
@@ -69,8 +74,10 @@ def register_batch_command(
 
     if depth_pose and not depth:
         raise fail("--depth-pose registers each pair's depth to its cloud: drop --no-depth")
+    if depth_pose and color_pose:
+        raise fail("choose one of --depth-pose and --color-pose")
     items = read_manifest(manifest, use_depth=depth, depth_scale=depth_scale)
-    with make_engine(model, threads, seed, workers, address, depth_pose) as engine:
+    with make_engine(model, threads, seed, workers, address, depth_pose, color_pose) as engine:
         summary = register_batch(items, out, engine, progress=not quiet)
     typer.echo(summary.line(), err=True)
     typer.echo(f"results in {out}", err=True)

@@ -81,8 +81,6 @@ def eval_command(
         raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
     if depth_pose and color_pose:
         raise fail("choose one of --depth-pose and --color-pose")
-    if color_pose and (workers is not None or address is not None):
-        raise fail("--color-pose runs in this process: drop --workers/--address")
     from m23d_infer.dataset import check_files, metadata_root, read_metadata, subsample
     from m23d_infer.evaluate import evaluate
 
@@ -106,8 +104,8 @@ def eval_command(
         from m23d.cli.batch_cmd import make_engine
         from m23d_infer.batch import evaluate_batch
 
-        with make_engine(model, threads, 0, workers, address, depth_pose) as engine:
-            report = evaluate_batch(metadata, engine, depth_pose=depth_pose, **options)
+        with make_engine(model, threads, 0, workers, address, depth_pose, color_pose) as engine:
+            report = evaluate_batch(metadata, engine, depth_pose=depth_pose, color_pose=color_pose, **options)
     else:
         report = evaluate(
             metadata,

@@ -402,6 +402,7 @@ class RegistrarSpec:
     max_points: int | None = None
     providers: tuple[str, ...] | None = None
     depth_pose: bool = False  # register(..., depth_pose=True): the RGB-D pose of every pair (each needs its depth)
+    color_pose: bool = False  # register(..., cloud_colors=C, color_pose=True): each pair's cloud must carry colours
 
     def build(self):
         from m23d_infer.registrar import DEFAULT_MAX_POINTS, Registrar
@@ -415,8 +416,12 @@ class RegistrarSpec:
         )
 
     def register_options(self) -> dict:
-        """The keyword arguments every ``Registrar.register`` call of a worker adds (``depth_pose``)."""
-        return {"depth_pose": True} if self.depth_pose else {}
+        """The keyword arguments every ``Registrar.register`` call of a worker adds (``depth_pose``, ``color_pose``;
+        the colours themselves are the pair's)."""
+        return {
+            **({"depth_pose": True} if self.depth_pose else {}),
+            **({"color_pose": True} if self.color_pose else {}),
+        }
 
     def with_threads(self, num_threads: int | None) -> "RegistrarSpec":
         return replace(self, num_threads=num_threads)
@@ -437,6 +442,17 @@ def load_item(item: BatchItem):
         )
     dep = read_depth(item.depth, item.depth_scale) if item.depth is not None else None
     return img, pts, K, dep
+
+
+def _cloud_colors(path):
+    """The colours of a manifest pair's cloud file (``--color-pose``); ConfigError when it has none."""
+    from m23d_infer.errors import ConfigError
+    from m23d_infer.io.readers import read_cloud_colors
+
+    colors = read_cloud_colors(path)
+    if colors is None:
+        raise ConfigError(f"{path} has no colours, and --color-pose needs them (a PLY with red, green, blue)")
+    return colors
 
 
 class PairWorker:
@@ -464,6 +480,8 @@ class PairWorker:
                 warnings.simplefilter("always", UserWarning)
                 img, pts, K, dep = load_item(item)
                 options = self.spec.register_options()
+                if self.spec.color_pose:
+                    options["cloud_colors"] = _cloud_colors(item.cloud)
                 result = self.registrar.register(img, pts, K, depth=dep, T_init=item.init_pose, **options)
             return {"id": item.id, **result.to_dict(), "error": None, "warnings": [str(w.message) for w in caught]}
         except Exception as exc:  # any failure of one pair is that pair's record, never the end of the run
@@ -483,6 +501,7 @@ class PairWorker:
         try:
             pair = load_pair(entry, root, self._k_cache)
             case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
+            colors = {"cloud_colors": pair.cloud_colors} if self.spec.color_pose else {}
             t = time.perf_counter()
             reg = self.registrar.register(
                 pair.image,
@@ -491,6 +510,7 @@ class PairWorker:
                 depth=pair.depth if use_depth or self.spec.depth_pose else None,
                 **case.register_kwargs(),
                 **self.spec.register_options(),
+                **colors,
             )
             return reg, time.perf_counter() - t
         except Exception as exc:
@@ -723,11 +743,12 @@ def evaluate_batch(
     out_pairs: bool = True,
     protocol=None,
     depth_pose: bool = False,
+    color_pose: bool = False,
 ):
     """:func:`m23d_infer.evaluate.evaluate` with the registrations made by ``engine``'s workers.
 
     The arguments are those of ``evaluate`` (the registrar is the one ``engine`` builds in each worker; with
-    ``depth_pose`` its spec must say ``depth_pose`` too, as ``m23d eval --depth-pose`` builds it).
+    ``depth_pose`` or ``color_pose`` its spec must say so too, as ``m23d eval --depth-pose|--color-pose`` builds it).
     The workers register; this process reads each pair again and computes its metrics with
     ``evaluate``'s own code, in split order, so the report equals the sequential one (per-pair
     ``seconds`` are the workers' registration times; a pair whose worker died twice is a failed pair
@@ -756,6 +777,7 @@ def evaluate_batch(
         every=every,
         protocol=protocol,
         depth_pose=depth_pose,
+        color_pose=color_pose,
     )
     for pair, seconds in zip(report.pairs, replay.seconds):
         pair.seconds = seconds

@@ -4,6 +4,7 @@ keypoints through ONNX Runtime, matching, the pose on a textured synthetic room,
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from typer.testing import CliRunner
 from bench.calibrate_color_pose import INLIER_GRID, choose_threshold, summarise
 from m23d.cli.app import app
 from m23d_infer.config import MatchingConfig
-from m23d_infer.errors import ConfigError, InputShapeError
+from m23d_infer.errors import ConfigError, DataError, InputShapeError
 from m23d_infer.feature_graph import FeatureGraph, sample_descriptors
 from m23d_infer.io.readers import read_cloud_colors, write_cloud_ply
 from m23d_infer.metrics import rmse
@@ -20,6 +21,7 @@ from m23d_infer.postprocess.color_pose import color_pose, mutual_matches, view_r
 from m23d_infer.preprocess.render import BACKGROUND, point_spacing, render_cloud
 from m23d_infer.preprocess.validate import validate_colors
 from m23d_infer.prior import axis_angle_matrix
+from tests.test_own_depth import prepared  # noqa: F401  (the fixture)
 
 K_VGA = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
 
@@ -264,3 +266,56 @@ def test_calibration_threshold_choice():
     assert (s["accepted"], s["accepted_wrong"], s["mismatched_accepted"], s["mismatched"]) == (2, 0, 0, 2)
     assert s["rr"] == pytest.approx(2 / 3) and s["accepted_rr"] == pytest.approx(2 / 3)
     assert choose_threshold([rec("a", "pair", 300, False)], 0.0, 0.0) == (INLIER_GRID[-1], False)
+
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tum-color"
+
+
+def test_register_batch_color_pose_lines(tmp_path):
+    manifest = tmp_path / "m.csv"
+    sample = EXAMPLE.parent / "synth-sample"
+    manifest.write_text(
+        "id,image,cloud,intrinsics\n"
+        f"tum,{EXAMPLE / 'image.jpg'},{EXAMPLE / 'cloud.ply'},{EXAMPLE / 'K.txt'}\n"
+        f"plain,{sample / 'image.png'},{sample / 'cloud.ply'},{sample / 'K.txt'}\n"
+    )
+    out = tmp_path / "o.jsonl"
+    args = ["register-batch", str(manifest), "-o", str(out), "--color-pose", "--threads", "1", "--quiet"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code in (0, 1), res.output
+    lines = {d["id"]: d for d in map(json.loads, out.read_text().splitlines())}
+    assert lines["tum"]["success"] and lines["tum"]["pose_source"] == "color" and lines["tum"]["color_inliers"] > 0
+    T = np.array(lines["tum"]["T_cam_from_cloud"])
+    from m23d_infer.io.readers import read_cloud
+
+    assert rmse(read_cloud(EXAMPLE / "cloud.ply"), T, np.loadtxt(EXAMPLE / "gt_pose.txt")) < 0.1
+    assert lines["plain"]["error"].startswith("ConfigError") and "has no colours" in lines["plain"]["error"]
+    both = CliRunner().invoke(app, args + ["--depth-pose"])
+    assert both.exit_code == 2 and "one of" in both.output
+
+
+def test_evaluate_batch_color_pose_equals_evaluate(prepared_colored):
+    from m23d_infer import Registrar
+    from m23d_infer.batch import RegistrarSpec, SequentialEngine, evaluate_batch
+    from m23d_infer.evaluate import evaluate
+
+    pkl = prepared_colored / "metadata" / "train.pkl"
+    direct = evaluate(pkl, Registrar(num_threads=1), progress=False, color_pose=True)
+    with SequentialEngine(RegistrarSpec(num_threads=1, color_pose=True)) as engine:
+        batched = evaluate_batch(pkl, engine, progress=False, color_pose=True)
+    assert batched.color_pose and direct.color_pose
+    assert [p.reason for p in batched.pairs] == [p.reason for p in direct.pairs]
+    assert [p.rmse for p in batched.pairs] == [p.rmse for p in direct.pairs]
+    for colors in prepared_colored.rglob("*.colors.npy"):
+        colors.unlink()
+    with pytest.raises(DataError, match="m23d data colors"):
+        evaluate(pkl, Registrar(num_threads=1), progress=False, color_pose=True)
+
+
+@pytest.fixture()
+def prepared_colored(prepared):  # noqa: F811
+    from m23d.data.fragment_colors import build_fragment_colors
+
+    root, raw, _ = prepared
+    build_fragment_colors(root, ["train"], raw, exclude_frames=0, progress=False)
+    return root

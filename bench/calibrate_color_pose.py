@@ -5,6 +5,10 @@
         --max-wrong 1 --records bench/results/color_pose_calibration.json
     python bench/calibrate_color_pose.py --from-records bench/results/color_pose_calibration.json --max-wrong 1
     python bench/calibrate_color_pose.py --val ... --set color_width_px=640    # other MatchingConfig settings
+    # depth_pose and color_pose together (rgbd_color_agreement_m): one process per subset, records merged
+    python bench/calibrate_color_pose.py --with-depth --val kitchen-val=datasets/real/metadata/val_kitchen.pkl:1 \\
+        --mismatch-from tum=datasets/real/metadata/val.pkl:9 --records D1.json     # and kitchen-train=train.pkl:5
+    python bench/calibrate_color_pose.py --from-records bench/results/rgbd_color_calibration.json
 
 Every pair of each ``NAME=METADATA:EVERY`` subset (clouds coloured by ``m23d data colors``) is registered with
 ``Registrar.register(..., cloud_colors=..., color_pose=True)`` (the bundled model unless ``--model``), once as
@@ -12,8 +16,13 @@ stored and once *mismatched*: the image against the cloud of a pair of another r
 the subsets given (seeded), for which any pose is wrong. A record keeps the colour pose's PnP inliers and matches,
 whether a pose was found, its RMSE against the ground truth (inf when mismatched) and the seconds.
 
-The rule accepts a pose with at least ``color_min_inliers`` inliers. On the *val* records the chosen threshold is,
-of those at which at most ``--max-false-success`` (2 %) of the mismatched pairs and at most ``--max-wrong`` (5 %) of
+With ``--with-depth`` each pair is registered with ``depth_pose`` and ``color_pose`` together, and the limit on the
+two poses' RMSE to each other (``rgbd_color_agreement_m``) is chosen the same way (``AGREEMENT_GRID``); in
+``bench/results/rgbd_color_calibration.json`` the TUM records, registered as a val subset of their own without
+mismatched pairs, were relabelled ``test``.
+
+The rule accepts a pose with at least ``color_min_inliers`` inliers. On the *val* records the chosen threshold is, of
+those at which at most ``--max-false-success`` (2 %) of the mismatched pairs and at most ``--max-wrong`` (5 %) of
 the accepted poses are wrong, the one that accepts the most right poses (mean accepted RR over the subsets; then the
 lowest). The table gives, per subset, RR (right, RMSE < 0.1 m, accepted or not), accepted RR, accepted (wrong) and
 mismatched accepted, on val and on *test* under the chosen threshold.
@@ -68,8 +77,19 @@ def _parse_set(items: Sequence[str]) -> dict:
     return out
 
 
-def collect(subsets: Sequence[tuple[str, Subset]], model=None, settings=None, progress: bool = True) -> list[dict]:
-    """Records of every (role, subset): each pair as stored, then mismatched against another subset's cloud."""
+def collect(
+    subsets: Sequence[tuple[str, Subset]],
+    model=None,
+    settings=None,
+    progress: bool = True,
+    with_depth: bool = False,
+    pool: Sequence[Subset] = (),
+    test_mismatched: bool = True,
+) -> list[dict]:
+    """Records of every (role, subset): each pair as stored, then mismatched against another room's cloud (from the
+    subsets and ``pool``, whose own pairs are not registered). ``with_depth``: ``depth_pose`` and ``color_pose``
+    together; the records add the two poses' agreement and whether each alone was accepted. ``test_mismatched``
+    False: the test subsets get no mismatched pairs (half the time)."""
     from m23d_infer.dataset import load_pair, metadata_root, read_metadata, subsample
     from m23d_infer.metrics import rmse
     from m23d_infer.progress import progress_bar
@@ -79,15 +99,17 @@ def collect(subsets: Sequence[tuple[str, Subset]], model=None, settings=None, pr
     if settings:
         registrar.config = registrar.config.with_matching(**settings)
     loaded = []
-    for role, sub in subsets:
+    for role, sub in [*subsets, *(("pool", s) for s in pool)]:
         entries = subsample(read_metadata(sub.metadata), sub.every)
         loaded.append((role, sub, [load_pair(e, metadata_root(sub.metadata)) for e in entries]))
     rng = np.random.default_rng(0)
     jobs = []
     for k, (role, sub, pairs) in enumerate(loaded):
+        if role == "pool":
+            continue
         for p in pairs:
             jobs.append((role, sub.name, p, p))
-        for p in pairs:
+        for p in pairs if role != "test" or test_mismatched else ():
             others = [q for _, _, qs in loaded for q in qs if room(q.scene_name) != room(p.scene_name)]
             if others:
                 jobs.append((role, sub.name, p, others[int(rng.integers(len(others)))]))
@@ -95,7 +117,10 @@ def collect(subsets: Sequence[tuple[str, Subset]], model=None, settings=None, pr
     with progress_bar(total=len(jobs), desc="colour pose", unit="pair", enabled=progress) as bar:
         for role, name, img, cloud in jobs:
             t = time.perf_counter()
-            reg = registrar.register(img.image, cloud.cloud, img.K, cloud_colors=cloud.cloud_colors, color_pose=True)
+            depth = {"depth": img.depth, "depth_pose": True} if with_depth else {}
+            reg = registrar.register(
+                img.image, cloud.cloud, img.K, cloud_colors=cloud.cloud_colors, color_pose=True, **depth
+            )
             seconds = time.perf_counter() - t
             matched = img is cloud
             err = (
@@ -114,10 +139,60 @@ def collect(subsets: Sequence[tuple[str, Subset]], model=None, settings=None, pr
                     "source": reg.pose_source,
                     "rmse": float(err),
                     "seconds": seconds,
+                    **(_depth_fields(reg, registrar.config.matching) if with_depth else {}),
                 }
             )
             bar.update(1)
     return out
+
+
+def _depth_fields(reg, m) -> dict:
+    """With ``--with-depth``: the agreement (m) and each pose's own verdict under the model's rules."""
+    return {
+        "agreement": float("inf") if reg.pose_agreement_m is None else float(reg.pose_agreement_m),
+        "depth_ok": bool(
+            reg.pose_found
+            and (reg.depth_fitness or 0.0) >= m.depth_min_fitness
+            and (reg.depth_stability or 0.0) >= m.depth_min_stability
+        ),
+        "color_ok": bool((reg.color_inliers or 0) >= m.color_min_inliers),
+    }
+
+
+#: Agreement thresholds tried (m), with ``--with-depth``.
+AGREEMENT_GRID = tuple(float(x) for x in np.round(np.arange(0.01, 0.2001, 0.01), 2))
+
+
+def agreement_summary(records: Sequence[dict], limit: float) -> dict:
+    """:func:`summarise` for the RGB-D pose accepted when both poses are and they agree within ``limit`` m."""
+    as_inliers = [{**r, "inliers": int(r["depth_ok"] and r["color_ok"] and r["agreement"] < limit)} for r in records]
+    return summarise(as_inliers, 1)
+
+
+def choose_agreement(
+    records: Sequence[dict], max_false_success: float = DEFAULT_MAX_FALSE_SUCCESS, max_wrong: float = DEFAULT_MAX_WRONG
+) -> tuple[float, bool]:
+    """(limit, True): of ``AGREEMENT_GRID``'s limits within both bounds, the one with the highest mean accepted RR
+    over the subsets (then the tightest); (the grid's first, False) when none is."""
+    return _choose(records, AGREEMENT_GRID, agreement_summary, max_false_success, max_wrong, AGREEMENT_GRID[0])
+
+
+def _choose(records, grid, summary, max_false_success, max_wrong, fallback):
+    """The first value of ``grid`` with the highest mean accepted RR over the subsets among those whose
+    ``summary(records, value)`` keeps mismatched accepted and wrong accepted within the bounds -> (value, True);
+    (fallback, False) when none does."""
+    subsets = list(dict.fromkeys(r["subset"] for r in records))
+    best = None
+    for value in grid:
+        s = summary(records, value)
+        if s["mismatched_accepted"] > max_false_success * max(s["mismatched"], 1):
+            continue
+        if s["accepted_wrong"] > max_wrong * max(s["accepted"], 1):
+            continue
+        rr = float(np.mean([summary([r for r in records if r["subset"] == n], value)["accepted_rr"] for n in subsets]))
+        if best is None or rr > best[0]:
+            best = (rr, value)
+    return (best[1], True) if best is not None else (fallback, False)
 
 
 def summarise(records: Sequence[dict], min_inliers: int) -> dict:
@@ -145,18 +220,7 @@ def choose_threshold(
 ) -> tuple[int, bool]:
     """(threshold, True): of ``INLIER_GRID``'s thresholds within both bounds over ``records``, the one with the
     highest mean accepted RR over the subsets (then the lowest); (the grid's last, False) when none is."""
-    subsets = list(dict.fromkeys(r["subset"] for r in records))
-    best = None
-    for th in INLIER_GRID:
-        s = summarise(records, th)
-        if s["mismatched_accepted"] > max_false_success * max(s["mismatched"], 1):
-            continue
-        if s["accepted_wrong"] > max_wrong * max(s["accepted"], 1):
-            continue
-        rr = float(np.mean([summarise([r for r in records if r["subset"] == n], th)["accepted_rr"] for n in subsets]))
-        if best is None or rr > best[0]:
-            best = (rr, th)
-    return (best[1], True) if best is not None else (INLIER_GRID[-1], False)
+    return _choose(records, INLIER_GRID, summarise, max_false_success, max_wrong, INLIER_GRID[-1])
 
 
 def table(records: Sequence[dict], min_inliers: int) -> str:
@@ -170,6 +234,19 @@ def main(argv=None) -> int:
     ap.add_argument("--val", action="append", default=[], metavar="NAME=METADATA:EVERY")
     ap.add_argument("--test", action="append", default=[], metavar="NAME=METADATA:EVERY")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a MatchingConfig setting")
+    ap.add_argument(
+        "--mismatch-from",
+        action="append",
+        default=[],
+        metavar="NAME=METADATA:EVERY",
+        help="clouds for mismatched pairs only (their own pairs are not registered)",
+    )
+    ap.add_argument("--no-test-mismatched", action="store_true", help="no mismatched pairs for the test subsets")
+    ap.add_argument(
+        "--with-depth",
+        action="store_true",
+        help="depth_pose and color_pose together: calibrate rgbd_color_agreement_m instead",
+    )
     ap.add_argument("--records", default=None, help="write the records (and the result) here as JSON")
     ap.add_argument("--from-records", default=None, help="analyse these records instead of registering")
     ap.add_argument("--max-false-success", type=float, default=DEFAULT_MAX_FALSE_SUCCESS)
@@ -177,29 +254,49 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     settings = _parse_set(args.set)
     if args.from_records:
-        saved = json.loads(Path(args.from_records).read_text())
-        records, settings = saved["records"], saved.get("settings", {})
+        records = []
+        for path in args.from_records.split(","):
+            saved = json.loads(Path(path).read_text())
+            records += saved["records"]
+            settings = saved.get("settings", {})
+        with_depth = bool(records) and "agreement" in records[0]
     else:
         if not args.val:
             ap.error("give at least one --val subset (or --from-records)")
         subsets = [("val", Subset.parse(v)) for v in args.val] + [("test", Subset.parse(v)) for v in args.test]
-        records = collect(subsets, args.model, settings)
+        pool = [Subset.parse(v) for v in args.mismatch_from]
+        records = collect(
+            subsets,
+            args.model,
+            settings,
+            with_depth=args.with_depth,
+            pool=pool,
+            test_mismatched=not args.no_test_mismatched,
+        )
+        with_depth = args.with_depth
     val = [r for r in records if r["role"] == "val"]
+    if with_depth:
+        limit, met = choose_agreement(val, args.max_false_success, args.max_wrong)
+        verdict = "the best limit within both bounds on val" if met else "NO limit meets both bounds on val"
+        print(f"rgbd_color_agreement_m = {limit:g} ({verdict})")
+        print(depth_table(records, limit, agreement_summary))
+        if args.records and not args.from_records:
+            _write(args, {"rgbd_color_agreement_m": limit, "met": met}, settings, records)
+        return 0
     th, met = choose_threshold(val, args.max_false_success, args.max_wrong)
     verdict = "the best threshold within both bounds on val" if met else "NO threshold meets both bounds on val"
     print(f"color_min_inliers = {th} ({verdict}); settings {settings or 'the defaults'}")
     print(table(records, th))
     if args.records and not args.from_records:
-        result = {
-            "color_min_inliers": th,
-            "met": met,
-            "max_false_success": args.max_false_success,
-            "max_wrong": args.max_wrong,
-            "settings": settings,
-            "records": records,
-        }
-        Path(args.records).write_text(json.dumps(json_safe(result), indent=1) + "\n")
+        _write(args, {"color_min_inliers": th, "met": met}, settings, records)
     return 0
+
+
+def _write(args, chosen: dict, settings: dict, records: list[dict]) -> None:
+    """The records file: the choice, the bounds it was made under, the settings and every record."""
+    result = {**chosen, "max_false_success": args.max_false_success, "max_wrong": args.max_wrong}
+    result.update(settings=settings, records=records)
+    Path(args.records).write_text(json.dumps(json_safe(result), indent=1) + "\n")
 
 
 if __name__ == "__main__":

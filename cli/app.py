@@ -107,7 +107,8 @@ def register(
     color_pose: bool = typer.Option(
         False,
         "--color-pose",
-        help="The cloud's colours: match the image to renderings of the coloured cloud (XFeat keypoints + PnP).",
+        help="The cloud's colours: match the image to renderings of the coloured cloud (XFeat keypoints + PnP); "
+        "with --depth-pose too, the RGB-D pose is accepted only where the two agree.",
     ),
     distortion: Optional[str] = typer.Option(
         None, "--distortion", help="OpenCV distortion coefficients 'k1,k2,p1,p2[,k3]'."
@@ -171,8 +172,6 @@ def register(
         raise fail("--depth-pose registers the image's depth to the cloud: add --depth DEPTH.png")
     if (depth_pose or color_pose) and search:
         raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
-    if depth_pose and color_pose:
-        raise fail("choose one of --depth-pose and --color-pose")
     colors = read_cloud_colors(cloud) if color_pose else None
     if color_pose and colors is None:
         raise fail(f"--color-pose needs a coloured cloud, and {cloud} has no colours (a PLY with red/green/blue)")

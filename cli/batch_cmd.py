@@ -74,8 +74,6 @@ def register_batch_command(
 
     if depth_pose and not depth:
         raise fail("--depth-pose registers each pair's depth to its cloud: drop --no-depth")
-    if depth_pose and color_pose:
-        raise fail("choose one of --depth-pose and --color-pose")
     items = read_manifest(manifest, use_depth=depth, depth_scale=depth_scale)
     with make_engine(model, threads, seed, workers, address, depth_pose, color_pose) as engine:
         summary = register_batch(items, out, engine, progress=not quiet)

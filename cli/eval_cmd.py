@@ -79,8 +79,6 @@ def eval_command(
     )
     if (depth_pose or color_pose) and search:
         raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
-    if depth_pose and color_pose:
-        raise fail("choose one of --depth-pose and --color-pose")
     from m23d_infer.dataset import check_files, metadata_root, read_metadata, subsample
     from m23d_infer.evaluate import evaluate
 

@@ -84,6 +84,7 @@ REGISTER_KEYS = (
     "depth_stability",
     "color_inliers",
     "color_matches",
+    "pose_agreement_m",
 )
 
 
@@ -386,6 +387,7 @@ def error_record(item_id: str, exc: BaseException) -> dict:
         "depth_stability": None,
         "color_inliers": None,
         "color_matches": None,
+        "pose_agreement_m": None,
         "error": message,
         "warnings": [],
     }

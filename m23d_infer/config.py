@@ -186,6 +186,8 @@ class MatchingConfig:
     color_min_cosine: float = 0.82
     color_reprojection_px: float = 3.0
     color_min_inliers: int = 15  # the rule chosen on val (bench/results/color_pose_calibration.json)
+    # depth_pose and color_pose together: the RGB-D pose is accepted when the colour pose lies within this RMSE (m)
+    rgbd_color_agreement_m: float = 0.2  # chosen on val (bench/results/rgbd_color_calibration.json)
 
     def __post_init__(self) -> None:
         _check_matching(self)
@@ -237,6 +239,7 @@ _MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "color_min_cosine": (-1.0, 1.0, True, True),
     "color_reprojection_px": (0.0, float("inf"), False, False),
     "color_min_inliers": (0, float("inf"), True, False),
+    "rgbd_color_agreement_m": (0.0, float("inf"), False, False),
 }
 
 

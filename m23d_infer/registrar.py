@@ -48,6 +48,8 @@ RECENTRE_ABOVE = 1000.0
 CONFIDENCE_HALF_INLIERS = 30
 #: Fewest coloured points ``register(color_pose=True)`` accepts.
 MIN_COLORED_POINTS = 100
+#: With ``depth_pose`` and ``color_pose``, the two poses are compared over about this many of the coloured points.
+AGREEMENT_POINTS = 5000
 
 
 def inlier_coverage(pixels: np.ndarray, inliers: np.ndarray, image_hw: tuple[int, int], grid: int) -> float:
@@ -201,7 +203,9 @@ class Registrar:
                 from the cloud's frame or the prior's camera; ``success`` is then the colour pose's PnP inliers
                 against ``color_min_inliers``, ``pose_source`` "color" or "image+color", ``color_inliers`` and
                 ``color_matches`` its support, and ``pixels``/``points``/``inliers`` its image-to-cloud matches (not
-                the image model's). Not combined with ``search`` or ``depth_pose``.
+                the image model's). Not combined with ``search``. With ``depth_pose`` too, both run independently
+                and the RGB-D pose is returned, accepted only when both are and the colour pose lies within
+                ``rgbd_color_agreement_m`` RMSE of it (``pose_source`` "depth+color", ``pose_agreement_m``).
 
         Returns:
             Registration with ``T_cam_from_cloud`` (x_cam = R p + t) and ``success``/``reason``.
@@ -218,8 +222,6 @@ class Registrar:
         if color_pose:
             if cloud_colors is None:
                 raise ConfigError("color_pose renders the cloud in its colours: pass cloud_colors (N, 3)")
-            if depth_pose:
-                raise ConfigError("choose one of depth_pose and color_pose")
         if search:
             if depth_pose or color_pose:
                 raise ConfigError("depth_pose and color_pose find the cloud's frame by themselves: drop search")
@@ -313,13 +315,19 @@ class Registrar:
         scores = np.asarray(fine.scores, dtype=np.float32)
         if color_pose:
             with timer("color"):
-                T_image = T if pnp.success else None
-                cp, success, reason, color_fields = self._color_pose(image, K, colored, prior, T_image)
-            T = cp.T_cam_from_cloud
+                # with depth_pose too, the colour pose gets no start from the depth pose: the two stay independent
+                T_image = T if pnp.success and not depth_pose else None
+                cp, color_ok, color_reason, color_fields = self._color_pose(image, K, colored, prior, T_image)
             if cp.found:  # the correspondences reported are the colour pose's
                 pixels, points_out, scores, inliers = cp.pixels, cp.points, cp.scores, cp.inliers
                 coverage = inlier_coverage(pixels, inliers, prepared.original_hw, cfg.matching.coverage_grid)
-            pnp = replace(pnp, success=cp.found)
+            if depth_pose:  # the RGB-D pose, accepted only where the colour pose agrees with it
+                T, success, reason, agreement = self._agree(T, pnp.success, success, reason, cp, color_ok, colored[0])
+                color_fields.update(pose_source="depth+color", pose_agreement_m=agreement)
+                depth_fields.pop("pose_source", None)
+            else:
+                T, success, reason = cp.T_cam_from_cloud, color_ok, color_reason
+                pnp = replace(pnp, success=cp.found)
         t = self._timings(timer, total_start)
         return Registration(
             T_cam_from_cloud=T,
@@ -377,6 +385,29 @@ class Registrar:
             )
             return cp, False, reason, fields
         return cp, True, "", fields
+
+    def _agree(self, T_depth, depth_found, depth_ok, depth_reason, cp, color_ok, points):
+        """``depth_pose`` and ``color_pose`` together: the RGB-D pose, accepted when both poses are and the colour
+        pose lies within ``MatchingConfig.rgbd_color_agreement_m`` RMSE of it over the coloured points ->
+        (pose, accepted, reason, agreement in m or None)."""
+        from m23d_infer.metrics import rmse
+
+        limit = self.config.matching.rgbd_color_agreement_m
+        if not (depth_found and cp.found):
+            return T_depth, False, depth_reason or cp.reason, None
+        step = max(1, len(points) // AGREEMENT_POINTS)
+        agreement = float(rmse(points[::step], cp.T_cam_from_cloud, T_depth))
+        if not depth_ok:
+            return T_depth, False, depth_reason, agreement
+        if not color_ok:
+            return T_depth, False, "the colour pose, needed to confirm the RGB-D pose, was rejected", agreement
+        if agreement >= limit:
+            reason = (
+                f"the colour and RGB-D poses disagree by {agreement:.3f} m RMSE (rgbd_color_agreement_m {limit:g}): "
+                "one of them is wrong, or both are near misses"
+            )
+            return T_depth, False, reason, agreement
+        return T_depth, True, "", agreement
 
     def _confidence_of(self, depth_fields: dict, color_fields: dict, inliers: np.ndarray) -> float:
         """Registration.confidence: the depth fitness (depth_pose), the colour pose's inliers on the image

@@ -44,13 +44,16 @@ class Registration:
             was found. Both are independent of the cloud's frame.
         pose_source: "image" (the image model's pose), or with ``register(..., depth_pose=True)`` "depth" (the
             depth-to-cloud RANSAC's start won the ICP) or "image+depth" (the image pose's did), or with
-            ``color_pose=True`` "color" (a rendered view's) or "image+color" (the image pose, re-rendered, won).
+            ``color_pose=True`` "color" (a rendered view's) or "image+color" (the image pose, re-rendered, won), or
+            with both "depth+color" (the RGB-D pose, checked against the colour pose).
         depth_fitness, depth_rmse_m: with ``depth_pose``, the fraction of the depth points within
             ``depth_icp_distance_m`` of the cloud under the pose and their RMS distance (m); None otherwise.
         depth_stability: with ``depth_pose``, how well the matched surface pins the pose, in [0, 1] (0: it can
             slide along it, as along one wall); None otherwise.
         color_inliers, color_matches: with ``color_pose``, the PnP inliers of the colour pose and the
             image-to-rendering matches behind them (at ``MatchingConfig.color_width_px``); None otherwise.
+        pose_agreement_m: with ``depth_pose`` and ``color_pose``, the RMSE (m) between the two poses over the
+            coloured points; None otherwise.
         search_tried, search_best: with ``register(..., search=True)``, how many guesses of the cloud's frame
             were registered and the index of the one kept (``m23d_infer.hypotheses``); None without search.
     """
@@ -78,6 +81,7 @@ class Registration:
     depth_stability: float | None = None
     color_inliers: int | None = None
     color_matches: int | None = None
+    pose_agreement_m: float | None = None
 
     @property
     def R(self) -> np.ndarray:
@@ -119,6 +123,7 @@ class Registration:
             "depth_stability": _float_or_none(self.depth_stability),
             "color_inliers": self.color_inliers,
             "color_matches": self.color_matches,
+            "pose_agreement_m": _float_or_none(self.pose_agreement_m),
         }
 
 

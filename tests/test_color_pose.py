@@ -167,8 +167,6 @@ def test_registrar_color_pose(room):
     reg = Registrar(num_threads=1)
     with pytest.raises(ConfigError, match="cloud_colors"):
         reg.register(photo, pts, K_VGA, color_pose=True)
-    with pytest.raises(ConfigError, match="one of"):
-        reg.register(photo, pts, K_VGA, depth=np.ones((480, 640)), depth_pose=True, cloud_colors=cols, color_pose=True)
     with pytest.raises(ConfigError, match="drop search"):
         reg.register(photo, pts, K_VGA, search=True, cloud_colors=cols, color_pose=True)
     with pytest.raises(InputShapeError, match="colours for"):
@@ -290,8 +288,6 @@ def test_register_batch_color_pose_lines(tmp_path):
 
     assert rmse(read_cloud(EXAMPLE / "cloud.ply"), T, np.loadtxt(EXAMPLE / "gt_pose.txt")) < 0.1
     assert lines["plain"]["error"].startswith("ConfigError") and "has no colours" in lines["plain"]["error"]
-    both = CliRunner().invoke(app, args + ["--depth-pose"])
-    assert both.exit_code == 2 and "one of" in both.output
 
 
 def test_evaluate_batch_color_pose_equals_evaluate(prepared_colored):
@@ -319,3 +315,55 @@ def prepared_colored(prepared):  # noqa: F811
     root, raw, _ = prepared
     build_fragment_colors(root, ["train"], raw, exclude_frames=0, progress=False)
     return root
+
+
+def test_rgbd_and_color_pose_together_accept_only_when_they_agree(room):
+    from m23d_infer import Registrar
+
+    pts, cols, T_gt, photo = room
+    view = render_cloud(pts, cols, T_gt, K_VGA, (480, 640), point_spacing(pts))
+    depth = np.zeros((480, 640))
+    shown = view.point_index >= 0
+    depth[shown] = (pts[view.point_index[shown]] @ T_gt[:3, :3].T + T_gt[:3, 3])[:, 2]
+    reg = Registrar(num_threads=1)
+    both = dict(depth=depth, depth_pose=True, color_pose=True)
+    out = reg.register(photo, pts, K_VGA, cloud_colors=cols, **both)
+    assert out.success and out.pose_source == "depth+color", out.reason
+    assert out.pose_agreement_m < MatchingConfig().rgbd_color_agreement_m and out.depth_fitness > 0
+    assert out.color_inliers >= MatchingConfig().color_min_inliers
+    assert rmse(pts, out.T_cam_from_cloud, T_gt) < 0.03
+    assert json.loads(json.dumps(out.to_dict()))["pose_agreement_m"] == pytest.approx(out.pose_agreement_m)
+    # colours of another texture: the RGB-D pose alone is right, but nothing confirms it
+    other = np.random.default_rng(3).integers(0, 256, cols.shape).astype(np.uint8)
+    unconfirmed = reg.register(photo, pts, K_VGA, cloud_colors=other, **both)
+    assert not unconfirmed.success and "colour" in unconfirmed.reason
+
+
+def test_agreement_limit_choice():
+    from bench.calibrate_color_pose import choose_agreement
+
+    def rec(kind, agreement, right, depth_ok=True, color_ok=True, cloud="kitchen"):
+        return {
+            "subset": "a",
+            "kind": kind,
+            "found": True,
+            "inliers": 0,
+            "rmse": 0.02 if right else 0.15,
+            "seconds": 1.0,
+            "role": "val",
+            "image_file": "kitchen/seq-01/frame-000002.color.jpg",
+            "cloud_file": f"{cloud}/seq-01/fragment-000.npy",
+            "agreement": agreement,
+            "depth_ok": depth_ok,
+            "color_ok": color_ok,
+        }
+
+    records = [
+        rec("pair", 0.015, True),
+        rec("pair", 0.035, True),
+        rec("pair", 0.045, False),
+        rec("pair", 0.01, True, color_ok=False),
+        rec("mismatched", 0.5, False, cloud="office"),
+    ]
+    limit, met = choose_agreement(records, max_false_success=0.0, max_wrong=0.0)
+    assert met and limit == pytest.approx(0.04)  # keeps 0.015 and 0.035, drops the near miss at 0.045

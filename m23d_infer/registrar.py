@@ -203,9 +203,10 @@ class Registrar:
                 from the cloud's frame or the prior's camera; ``success`` is then the colour pose's PnP inliers
                 against ``color_min_inliers``, ``pose_source`` "color" or "image+color", ``color_inliers`` and
                 ``color_matches`` its support, and ``pixels``/``points``/``inliers`` its image-to-cloud matches (not
-                the image model's). Not combined with ``search``. With ``depth_pose`` too, both run independently
-                and the RGB-D pose is returned, accepted only when both are and the colour pose lies within
-                ``rgbd_color_agreement_m`` RMSE of it (``pose_source`` "depth+color", ``pose_agreement_m``).
+                the image model's). Not combined with ``search`` or a non-zero ``dist``. With ``depth_pose``
+                too, both run independently and the RGB-D pose is returned, accepted only when both are and the
+                colour pose lies within ``rgbd_color_agreement_m`` RMSE of it (``pose_source`` "depth+color",
+                ``pose_agreement_m``).
 
         Returns:
             Registration with ``T_cam_from_cloud`` (x_cam = R p + t) and ``success``/``reason``.
@@ -222,6 +223,10 @@ class Registrar:
         if color_pose:
             if cloud_colors is None:
                 raise ConfigError("color_pose renders the cloud in its colours: pass cloud_colors (N, 3)")
+            if dist is not None and np.any(np.asarray(dist, np.float64) != 0):
+                raise ConfigError(
+                    "color_pose does not model lens distortion: undistort the image (cv2.undistort) and pass dist=None"
+                )
         if search:
             if depth_pose or color_pose:
                 raise ConfigError("depth_pose and color_pose find the cloud's frame by themselves: drop search")

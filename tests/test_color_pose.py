@@ -167,6 +167,8 @@ def test_registrar_color_pose(room):
     reg = Registrar(num_threads=1)
     with pytest.raises(ConfigError, match="cloud_colors"):
         reg.register(photo, pts, K_VGA, color_pose=True)
+    with pytest.raises(ConfigError, match="undistort"):
+        reg.register(photo, pts, K_VGA, dist=np.array([0.1, 0, 0, 0]), cloud_colors=cols, color_pose=True)
     with pytest.raises(ConfigError, match="drop search"):
         reg.register(photo, pts, K_VGA, search=True, cloud_colors=cols, color_pose=True)
     with pytest.raises(InputShapeError, match="colours for"):

@@ -41,6 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.calibrate_depth_pose import summarise as depth_summarise  # noqa: E402
 from bench.calibrate_depth_pose import table as depth_table  # noqa: E402
 from bench.prescreen import Subset  # noqa: E402
 from m23d_infer.io.json_values import json_safe  # noqa: E402
@@ -195,24 +196,15 @@ def _choose(records, grid, summary, max_false_success, max_wrong, fallback):
     return (best[1], True) if best is not None else (fallback, False)
 
 
+def accepts(record: dict, min_inliers: int) -> bool:
+    """The threshold accepts the record's pose."""
+    return bool(record["found"] and record["inliers"] >= min_inliers)
+
+
 def summarise(records: Sequence[dict], min_inliers: int) -> dict:
-    """One subset's figures at a threshold: pairs, RR, accepted RR (fractions), accepted, wrong accepted,
-    mismatched, mismatched accepted (counts), median seconds."""
-    real = [r for r in records if r["kind"] == "pair"]
-    mism = [r for r in records if is_mismatch(r)]
-    right = np.array([r["rmse"] < RMSE_THRESHOLD for r in real], bool)
-    acc = np.array([r["found"] and r["inliers"] >= min_inliers for r in real], bool)
-    n = max(len(real), 1)
-    return {
-        "pairs": len(real),
-        "rr": float(right.sum() / n),
-        "accepted_rr": float((right & acc).sum() / n),
-        "accepted": int(acc.sum()),
-        "accepted_wrong": int((acc & ~right).sum()),
-        "mismatched": len(mism),
-        "mismatched_accepted": sum(1 for r in mism if r["found"] and r["inliers"] >= min_inliers),
-        "median_seconds": float(np.median([r["seconds"] for r in real])) if real else 0.0,
-    }
+    """One subset's figures at a threshold (:func:`bench.calibrate_depth_pose.summarise`'s, mismatched pairs of
+    the same room left out)."""
+    return depth_summarise(records, min_inliers, accepts, is_mismatch)
 
 
 def choose_threshold(

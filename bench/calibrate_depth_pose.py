@@ -99,15 +99,20 @@ def accepts(record: dict, rule: tuple[float, float]) -> bool:
     return bool(record["found"] and record["fitness"] >= rule[0] and record.get("stability", 0.0) >= rule[1])
 
 
-def summarise(records: Sequence[dict], rule: tuple[float, float]) -> dict:
-    """One subset's figures under a rule (min fitness, min stability): pairs, RR (right, accepted or not), accepted
-    RR, accepted, wrong accepted, mismatched pairs and how many of them were accepted (fractions of the pairs;
-    counts)."""
+def _is_mismatched(record: dict) -> bool:
+    return record["kind"] == "mismatched"
+
+
+def summarise(records: Sequence[dict], rule, accepts_record=accepts, is_mismatched=_is_mismatched) -> dict:
+    """One subset's figures under a rule (here min fitness, min stability): pairs, RR (right, accepted or not),
+    accepted RR, accepted, wrong accepted, mismatched pairs and how many of them were accepted (fractions of the
+    pairs; counts). ``accepts_record(record, rule)`` and ``is_mismatched(record)`` let the colour pose's calibration
+    use the same figures."""
     real = [r for r in records if r["kind"] == "pair"]
-    mism = [r for r in records if r["kind"] == "mismatched"]
+    mism = [r for r in records if is_mismatched(r)]
     right = np.array([r["rmse"] < RMSE_THRESHOLD for r in real], bool)
-    acc = np.array([accepts(r, rule) for r in real], bool)
-    acc_m = sum(1 for r in mism if accepts(r, rule))
+    acc = np.array([accepts_record(r, rule) for r in real], bool)
+    acc_m = sum(1 for r in mism if accepts_record(r, rule))
     n = max(len(real), 1)
     return {
         "pairs": len(real),

@@ -130,14 +130,14 @@ def build_fragment_colors(
     images = defaultdict(set)  # (scene, sequence) -> frame numbers shown as images
     for e in entries:
         images[e["scene_name"], e["sequence"]].add(int(e["image_frame"]))
-    fragments: dict[str, dict] = {}
+    pairs_of: dict[str, list[dict]] = defaultdict(list)  # fragment -> the pairs that show it
     for e in entries:
-        fragments.setdefault(e["cloud_file"], e)
+        pairs_of[e["cloud_file"]].append(e)
+    by_seq = defaultdict(list)
+    for cloud_file, pairs in pairs_of.items():
+        by_seq[pairs[0]["scene_name"], pairs[0]["sequence"]].append((cloud_file, pairs))
     shares, excluded = [], set()
-    with progress_bar(total=len(fragments), desc="colour fragments", unit="fragment", enabled=progress) as bar:
-        by_seq = defaultdict(list)
-        for cloud_file, e in fragments.items():
-            by_seq[e["scene_name"], e["sequence"]].append((cloud_file, e))
+    with progress_bar(total=len(pairs_of), desc="colour fragments", unit="fragment", enabled=progress) as bar:
         for (scene, seq), items in sorted(by_seq.items()):
             K = read_intrinsics(root / scene / INTRINSICS_FILE)
             frames = {n: (c, d, p) for n, c, d, p in sequence_frames(raw / scene / seq)}
@@ -145,11 +145,11 @@ def build_fragment_colors(
                 raise DataError(f"no frames of {scene}/{seq} under {raw} (m23d data real keeps them unless --drop-raw)")
             poses = {n: np.loadtxt(p).reshape(4, 4) for n, (_, _, p) in frames.items()}
             banned = {f + k for f in images[scene, seq] for k in range(-exclude_frames, exclude_frames + 1)}
-            for cloud_file, e in items:
+            for cloud_file, pairs in items:
                 points = np.load(root / cloud_file).astype(np.float64)
-                for pair in (x for x in entries if x["cloud_file"] == cloud_file):
+                for pair in pairs:
                     _check_pose(pair, poses, points)
-                a, b = (int(x) for x in e["fragment_frames"])
+                a, b = (int(x) for x in pairs[0]["fragment_frames"])
                 used = [n for n in range(a, b + 1) if n in frames and n not in banned]
                 excluded.update((scene, seq, n) for n in range(a, b + 1) if n in banned)
                 views = [
@@ -165,7 +165,7 @@ def build_fragment_colors(
                 shares.append(float((rgba[:, 3] > 0).mean()))
                 bar.update(1)
     return {
-        "fragments": len(fragments),
+        "fragments": len(pairs_of),
         "coloured_fraction": round(float(np.mean(shares)), 4) if shares else 0.0,
         "excluded_frames": len(excluded),
     }

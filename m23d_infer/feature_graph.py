@@ -104,10 +104,7 @@ class FeatureGraph:
         desc, scores = self.maps(image)
         flat = scores.ravel()
         idx = np.flatnonzero(flat > 0)
-        if len(idx) > top_k:
-            idx = idx[np.argsort(-flat[idx], kind="stable")[:top_k]]
-        else:
-            idx = idx[np.argsort(-flat[idx], kind="stable")]
+        idx = idx[np.argsort(-flat[idx], kind="stable")[:top_k]]
         w = scores.shape[1]
         xy = np.stack([idx % w, idx // w], axis=1).astype(np.float64)
         return Keypoints(xy=xy, descriptors=sample_descriptors(desc, xy), scores=flat[idx].astype(np.float32))

@@ -118,6 +118,11 @@ def rgb_image(image) -> np.ndarray:
     img = to_float_image(image)
     if img.shape[2] == 1:
         img = np.repeat(img, 3, axis=2)
+    return _to_uint8(img)
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    """A float image in [0, 1] -> uint8, rounded."""
     return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
 
 
@@ -219,7 +224,7 @@ def prepare_image(
         rgb = np.repeat(img, 3, axis=2)
     grey = grey.astype(np.float32)
     tensor = (grey - grey.mean(dtype=np.float64)).astype(np.float32)[None, None]
-    rgb8 = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8)
+    rgb8 = _to_uint8(rgb)
     return PreparedImage(
         tensor=np.ascontiguousarray(tensor),
         K=scale_intrinsics(k, sx, sy),

@@ -8,9 +8,10 @@ machine the CPU time is the steadier of the two).
 
 The input is chosen as by ``bench/runtime.py --mode real`` (same options). Parts: ``search`` (the window
 search of each radius; of it ``visible`` = projection + z-buffer, and for the fast path ``score`` = the BLAS
-window scores and ``pick`` = the maximum and its exact re-scoring), ``lm`` (cv2.solvePnPRefineLM),
-``close`` (the fits' inlier test) and the rest of the function. Both paths must give the same pose; the script
-checks it.
+window scores and ``pick`` = the maximum and its exact re-scoring), ``lm`` (the pose fits: cv2.solvePnPRefineLM
+in the reference, ``pose_fit.fit_pose`` in the fast path without distortion), ``close`` (the fits' inlier test)
+and the rest of the function. Both paths must give the same rounds and the same pose within
+``runtime.REFERENCE_POSE_TOL``; the script checks it.
 """
 
 from __future__ import annotations
@@ -77,6 +78,7 @@ class _Clock:
 def profile(args_refine: tuple, runs: int) -> dict:
     import cv2
 
+    from m23d.bench.runtime import REFERENCE_POSE_TOL
     from m23d_infer.postprocess import refine
 
     clock = _Clock()
@@ -87,6 +89,7 @@ def profile(args_refine: tuple, runs: int) -> dict:
         (refine._WindowSearch, "_score_windows", clock.wrap(refine._WindowSearch, "_score_windows", "score")),
         (refine._WindowSearch, "_pick", clock.wrap(refine._WindowSearch, "_pick", "pick")),
         (refine, "_close", clock.wrap(refine, "_close", "close")),
+        (refine, "fit_pose", clock.wrap(refine, "fit_pose", "lm")),
     ]
     lm = cv2.solvePnPRefineLM
 
@@ -128,10 +131,15 @@ def profile(args_refine: tuple, runs: int) -> dict:
         for owner, name, f in saved:
             setattr(owner, name, f)
     a, b = poses["reference"], poses["fast"]
+    angle = float(np.arccos(np.clip((np.trace(a.R.T @ b.R) - 1) / 2, -1, 1)))
     same = bool(
-        np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and a.radii == b.radii and a.num_matches == b.num_matches
+        angle < REFERENCE_POSE_TOL
+        and np.abs(a.t - b.t).max() < REFERENCE_POSE_TOL
+        and a.radii == b.radii
+        and a.num_matches == b.num_matches
     )
-    out = {"runs": runs, "same_pose": same, "radii": list(b.radii), "num_matches": b.num_matches}
+    out = {"runs": runs, "same_pose": same, "pose_tol": REFERENCE_POSE_TOL, "radii": list(b.radii)}
+    out["num_matches"] = b.num_matches
     for v, kinds in parts.items():
         out[v] = {kind: {label: float(np.median(x)) for label, x in rec.items()} for kind, rec in kinds.items()}
     out["ratio_reference_over_fast"] = {
@@ -160,8 +168,8 @@ def format_profile(res: dict) -> str:
     return (
         markdown_table(["refine", "clock", *labels, "search%", "lm%"], rows, align=True)
         + f"\n\nms per refine_pose, median of {res['runs']} interleaved calls; reference/fast: wall "
-        f"{r['wall']:.2f}x, CPU {r['cpu']:.2f}x; same pose: {res['same_pose']}; radii {res['radii']}, "
-        f"{res['num_matches']} matches in the last round"
+        f"{r['wall']:.2f}x, CPU {r['cpu']:.2f}x; same pose (within {res['pose_tol']:g}): {res['same_pose']}; "
+        f"radii {res['radii']}, {res['num_matches']} matches in the last round"
     )
 
 

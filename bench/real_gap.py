@@ -4,6 +4,7 @@
     python bench/real_gap.py own-depth --metadata datasets/real/metadata/val.pkl --every 15 [--frame camera]
     python bench/real_gap.py thickness --metadata datasets/synth-v1w/metadata/val.pkl --every 15 --sigmas 0,0.01,0.02
     python bench/real_gap.py thickness --metadata datasets/real/metadata/val_kitchen.pkl --every 2 --sigmas 0 --thin 48
+    python bench/real_gap.py pose-fit --metadata datasets/real/metadata/val.pkl --every 3 --record color.json
 
 - ``align``: how far the stored cloud, moved into the camera by its ground truth, lies from the surface that the
   image's own depth shows: the median distance (cm) from its points in the view to the back-projected depth. A
@@ -16,12 +17,19 @@
   registration (the ground truth is unchanged): how much surface thickness alone costs. ``--thin K`` then
   voxelises the cloud at ``THIN_VOXEL_M`` and projects every point onto the plane of its K nearest neighbours
   (:func:`thin`): how much of it a thinner surface gets back (sigma 0 with a real split: a real fragment thinned).
+- ``pose-fit``: which pose the data fit better, the ground truth or the one an ``m23d eval --out`` record
+  (``--record``, same metadata and ``--every``) found: the image's own depth (the ``align`` distance under each)
+  and, where the cloud has colours, the photo (:func:`photo_ncc`: the photo against the coloured cloud rendered
+  under each), per pair, summarised for the accepted right, the accepted wrong and the rejected pairs. A colour
+  pose never sees the depth, so the depth is an independent judge of it; the photo is not (the pose was fitted
+  to it), but the ground truth should fit it best where the ground truth is right.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -38,6 +46,8 @@ from m23d_infer.tables import text_table
 
 #: ``align`` measures every k-th cloud point in the view (against every depth pixel).
 ALIGN_CLOUD_STEP = 10
+#: ``pose-fit`` renders the coloured cloud this many pixels wide (the colour pose's refinement width).
+PHOTO_FIT_WIDTH = 320
 #: ``--thin`` voxelises at this size (m) first, so the neighbourhoods cost the same whatever the cloud's density.
 THIN_VOXEL_M = 0.02
 
@@ -54,9 +64,11 @@ def own_surface(pair) -> np.ndarray:
     return backproject_image(np.nan_to_num(pair.depth, nan=0.0), pair.K, np.inf)
 
 
-def alignment_cm(pair) -> float:
-    """Median distance (cm) from the stored cloud's points in the view (under the ground truth) to the own depth."""
-    cam = to_frame(np.asarray(pair.T_cam_from_cloud, np.float64), pair.cloud)
+def alignment_cm(pair, T_cam_from_cloud: np.ndarray | None = None) -> float:
+    """Median distance (cm) from the stored cloud's points in the view (under ``T_cam_from_cloud``, by default
+    the ground truth) to the own depth."""
+    T = pair.T_cam_from_cloud if T_cam_from_cloud is None else T_cam_from_cloud
+    cam = to_frame(np.asarray(T, np.float64), pair.cloud)
     cam = cam[cam[:, 2] > 0.1]
     uv = cam @ np.asarray(pair.K, np.float64).T
     uv = uv[:, :2] / uv[:, 2:]
@@ -117,9 +129,78 @@ def _metrics(reg, T_gt, cloud, pair):
     return pair_metrics(reg.pixels, reg.points, T, T_gt, cloud, np.nan_to_num(pair.depth, nan=0.0), pair.K)
 
 
+def photo_ncc(pair, T_cam_from_cloud: np.ndarray, width: int = PHOTO_FIT_WIDTH) -> float:
+    """Normalised cross-correlation of the gradient magnitudes of the photo and of the pair's coloured cloud
+    rendered under ``T_cam_from_cloud`` (:func:`m23d_infer.preprocess.render.render_cloud`, ``width`` px wide),
+    over the pixels the rendering covers (eroded by one pixel, so the splats' edges do not count)."""
+    import cv2
+
+    from m23d_infer.postprocess.color_pose import _resize, _scaled_K, working_size
+    from m23d_infer.preprocess.render import point_spacing, render_cloud
+
+    known = pair.cloud_colors[:, 3] > 0
+    points, colors = pair.cloud[known], pair.cloud_colors[known, :3]
+    hw = working_size(pair.image.shape[:2], width)
+    K = _scaled_K(pair.K, pair.image.shape[:2], hw)
+    view = render_cloud(points, colors, T_cam_from_cloud, K, hw, point_spacing(points))
+    shown = cv2.erode((view.point_index >= 0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+    def gradient(rgb):
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        return np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))[shown].astype(np.float64)
+
+    a, b = gradient(_resize(pair.image, hw)), gradient(view.rgb)
+    a, b = a - a.mean(), b - b.mean()
+    return float((a * b).sum() / (np.sqrt((a * a).sum() * (b * b).sum()) + 1e-12))
+
+
+def pose_fit(metadata: str, every: int, limit: int | None, record: str, out: str | None = None) -> int:
+    """The ``pose-fit`` measurement (module docstring); prints the table, returns 0."""
+    import json
+
+    pairs_rec = json.loads(Path(record).read_text())["pairs"]
+    rows_out, groups = [], {"accepted right": [], "accepted wrong": [], "rejected": []}
+    for k, pair in enumerate(_pairs(metadata, every, limit)):
+        rec = pairs_rec[k]
+        if (rec["image_file"], rec["cloud_file"]) != (pair.image_file, pair.cloud_file):
+            raise SystemExit(f"{record}: pair {k} is {rec['image_file']}, not {pair.image_file}: same --every?")
+        T_est = np.asarray(rec.get("T_est") or np.full((4, 4), np.nan), np.float64)
+        if not np.isfinite(T_est).all():
+            continue
+        row = {"image_file": pair.image_file, "rmse": rec["rmse"]}
+        row["group"] = (
+            "rejected" if not rec["registrar_success"] else "accepted right" if rec["registered"] else "accepted wrong"
+        )
+        row["depth_gt_cm"], row["depth_est_cm"] = alignment_cm(pair), alignment_cm(pair, T_est)
+        if pair.cloud_colors is not None:
+            row["photo_gt"], row["photo_est"] = photo_ncc(pair, pair.T_cam_from_cloud), photo_ncc(pair, T_est)
+        groups[row["group"]].append(row)
+        rows_out.append(row)
+    rows = []
+    for name, v in groups.items():
+        if not v:
+            continue
+        col = {key: np.asarray([r.get(key, np.nan) for r in v]) for key in v[0] if key.startswith(("depth", "photo"))}
+        cells = [name, str(len(v))]
+        cells += [f"{np.median(col['depth_gt_cm']):.2f} / {np.median(col['depth_est_cm']):.2f}"]
+        cells += [f"{100 * np.mean(col['depth_est_cm'] < col['depth_gt_cm']):.0f}"]
+        if "photo_gt" in col:
+            cells += [f"{np.median(col['photo_gt']):.3f} / {np.median(col['photo_est']):.3f}"]
+            cells += [f"{100 * np.mean(col['photo_est'] > col['photo_gt']):.0f}"]
+        rows.append(cells)
+    head = ["pairs", "n", "depth to cloud (cm), GT / estimate", "estimate fits the depth better %"]
+    if len(rows[0]) > 4:
+        head += ["photo gradient NCC, GT / estimate", "estimate fits the photo better %"]
+    print(text_table(head, rows))
+    print(f"\n{metadata} every {every}th, poses from {record}; medians over the pairs")
+    if out:
+        Path(out).write_text(json.dumps({"metadata": metadata, "every": every, "record": record, "pairs": rows_out}))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=("align", "own-depth", "thickness"))
+    p.add_argument("what", choices=("align", "own-depth", "thickness", "pose-fit"))
     p.add_argument("--metadata", required=True)
     p.add_argument("--every", type=int, default=15)
     p.add_argument("--limit", type=int, default=None)
@@ -129,7 +210,13 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0, help="own-depth: the random rigid transforms")
     p.add_argument("--frame", choices=OWN_FRAMES, default="random", help="own-depth: the frame of the cloud")
+    p.add_argument("--record", default=None, help="pose-fit: an `m23d eval --out` record of the same pairs")
+    p.add_argument("--out", default=None, help="pose-fit: write the per-pair figures (JSON) here")
     args = p.parse_args(argv)
+    if args.what == "pose-fit":
+        if not args.record:
+            p.error("pose-fit needs --record (an `m23d eval ... --out` file with per-pair poses)")
+        return pose_fit(args.metadata, args.every, args.limit, args.record, args.out)
     if args.what == "align":
         cm = [alignment_cm(pair) for pair in _pairs(args.metadata, args.every, args.limit)]
         print(

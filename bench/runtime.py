@@ -9,9 +9,9 @@ Two modes (``--mode``; ``both``, the default, runs the real input first):
   TUM depth 5000 / m and K fx = fy = 525, cx = 319.5, cy = 239.5), whose cloud is ``--real-points`` (20,000)
   of its own depth pixels moved by a small known rigid transform (``REAL_SHIFT``); by default the real TUM
   frame in ../shared/realdata/tum-frame when it is there, else the bundled sample (examples/synth-sample).
-  ``--compare-reference`` also times the reference postprocess (refinement ``refine._refine_pose_reference``, fine
-  matching with one similarity product per pair) in the same process, interleaved call by call, and checks that it
-  gives the same pose and inliers.
+  ``--compare-reference`` also times the reference postprocess (refinement ``refine._refine_pose_reference``, with
+  OpenCV's pose fits; fine matching with one similarity product per pair) in the same process, interleaved call by
+  call, and checks that it gives the same inliers and the same pose within ``REFERENCE_POSE_TOL``.
 * ``sweep``: random-weight presets (``--configs``) at ``--sizes`` x ``--points``, with the eager/ORT ratio.
 
     python -m m23d.bench.runtime --mode real --threads 2 --runs 10 --compare-reference
@@ -33,6 +33,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -55,6 +56,9 @@ TUM_DEPTH_SCALE = 5000.0
 #: The known rigid transform that moves a frame's back-projected depth into the cloud frame (cloud = R p_cam + t):
 #: 5 degrees about (1, 2, 3) / |(1, 2, 3)|, then (0.05, -0.03, 0.10) m. The true T_cam_from_cloud is its inverse.
 REAL_SHIFT = {"angle_deg": 5.0, "axis": (1.0, 2.0, 3.0), "t": (0.05, -0.03, 0.10)}
+#: ``--compare-reference``: the fast registration's pose must lie within this (rad, m) of the reference's (the
+#: reference refines with OpenCV's Levenberg-Marquardt, the fast path with its own, to the same minimum).
+REFERENCE_POSE_TOL = 1e-6
 
 
 def _stats(values) -> dict:
@@ -209,18 +213,20 @@ def worker_real(
     compare_reference: bool = False,
     arena: bool = True,
     depth_pose: bool = False,
+    malloc: bool = True,
 ) -> dict:
     """Stage timings of Registrar.register on one real input (no torch in this process), its outcome and peak
     RSS (``depth_pose``: the RGB-D pose, with the input's depth); with ``compare_reference`` the reference
     postprocess too (refinement: ``refine._refine_pose_reference``; fine matching: one similarity product per pair,
     ``matching._FINE_GEMM_MAX_MNK = 0``), call by call after the fast one."""
-    from m23d_infer import Registrar, graph
+    from m23d_infer import Registrar, graph, memory
     from m23d_infer import registrar as registrar_module
     from m23d_infer.metrics import rotation_error_deg, translation_error
     from m23d_infer.postprocess import matching, refine
 
     graph.ALLOW_SPINNING = bool(spin)
     graph.MEMORY_ARENA = bool(arena)
+    memory.TUNE_MALLOC = bool(malloc)
     data = np.load(inputs)
     image, cloud, K, T_gt = data["image"], data["cloud"], data["K"], data["T_gt"]
     rgbd = {}
@@ -234,12 +240,14 @@ def worker_real(
     if compare_reference:
         variants["reference"] = (refine._refine_pose_reference, 0)
     timings = {v: {s: [] for s in STAGES} for v in variants}
+    faults = {v: [] for v in variants}
     poses: dict = {}
     for i in range(warmup + runs):
         order = list(variants.items())
         for name, (fn, mnk) in order[::-1] if i % 2 else order:  # ABBA: a variant's place in a round evens out
             registrar_module.refine_pose = fn  # what Registrar._refine calls
             matching._FINE_GEMM_MAX_MNK = mnk
+            faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             try:
                 r = reg.register(image, cloud, K, **rgbd)
             finally:
@@ -247,6 +255,7 @@ def worker_real(
                 matching._FINE_GEMM_MAX_MNK = fine_mnk
             poses[name] = r
             if i >= warmup:
+                faults[name].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults_before)
                 for s in STAGES:
                     timings[name][s].append(r.timings[s])
     assert "torch" not in sys.modules
@@ -263,14 +272,24 @@ def worker_real(
         "num_correspondences": int(r.num_correspondences),
         "num_inliers": int(r.num_inliers),
         "peak_rss_mib": _peak_rss_mib(),
+        "page_faults_per_call": int(np.median(faults["fast"])),  # minor faults: fresh pages touched in a call
     }
     if np.isfinite(T_gt).all() and r.pose_found:
         out["rre_deg"] = rotation_error_deg(T[:3, :3], T_gt[:3, :3])
         out["rte_m"] = translation_error(T[:3, 3], T_gt[:3, 3])
     if compare_reference:
         ref = poses["reference"]
+        T_ref = ref.T_cam_from_cloud
+        difference = {
+            "rotation_deg": rotation_error_deg(T[:3, :3], T_ref[:3, :3]),
+            "translation_m": translation_error(T[:3, 3], T_ref[:3, 3]),
+        }
+        out["reference_pose_difference"] = difference
+        # the fits differ (numpy vs OpenCV's, both at the same minimum): the poses agree within REFERENCE_POSE_TOL
         out["same_as_reference"] = bool(
-            np.array_equal(ref.T_cam_from_cloud, T) and np.array_equal(ref.inliers, r.inliers)
+            np.array_equal(ref.inliers, r.inliers)
+            and np.radians(difference["rotation_deg"]) < REFERENCE_POSE_TOL
+            and difference["translation_m"] < REFERENCE_POSE_TOL
         )
     return out
 
@@ -529,11 +548,17 @@ def run_real(args) -> dict:
     )
     desc["depth_pose"] = bool(args.depth_pose)
     cases = []
-    grid = [(t, s == "on", a == "on") for t in args.threads for s in args.spin for a in args.arena]
-    for t, spin, arena in grid:
+    grid = [
+        (t, s == "on", a == "on", m == "on")
+        for t in args.threads
+        for s in args.spin
+        for a in args.arena
+        for m in args.malloc
+    ]
+    for t, spin, arena, malloc in grid:
         print(
             f"[bench] real {desc['name']} {desc['image_hw'][0]}x{desc['image_hw'][1]} {desc['cloud_points']} pts "
-            f"{t} thr spin {spin} arena {arena} ...",
+            f"{t} thr spin {spin} arena {arena} malloc {malloc} ...",
             file=sys.stderr,
             flush=True,
         )
@@ -541,6 +566,7 @@ def run_real(args) -> dict:
             "threads": t,
             "spin": spin,
             "arena": arena,
+            "malloc": malloc,
             "runtime": _run_worker(
                 "real",
                 t,
@@ -552,6 +578,7 @@ def run_real(args) -> dict:
                 compare_reference=args.compare_reference,
                 arena=arena,
                 depth_pose=args.depth_pose,
+                malloc=malloc,
             ),
         }
         cases.append(case)
@@ -561,7 +588,7 @@ def run_real(args) -> dict:
 def format_real_table(results: dict) -> str:
     real = results["real"]
     ms = lambda s: f"{1000 * s['median']:.0f}"  # noqa: E731
-    head = ["refine", "thr", "arena", *STAGES, "outside%", "ok", "inliers", "RRE deg", "RTE m", "RSS MiB"]
+    head = ["refine", "thr", "arena", "malloc", *STAGES, "outside%", "ok", "inliers", "RRE deg", "RTE m", "RSS MiB"]
     rows = []
     for c in real["cases"]:
         rt = c["runtime"]
@@ -572,6 +599,7 @@ def format_real_table(results: dict) -> str:
                     variant,
                     str(c["threads"]),
                     "on" if c.get("arena", True) else "off",
+                    "on" if c.get("malloc", True) else "off",
                     *[ms(st[s]) for s in STAGES],
                     f"{100 * outside:.0f}",
                     "yes" if rt["success"] else "no",
@@ -591,7 +619,9 @@ def format_real_table(results: dict) -> str:
     )
     same = [c["runtime"].get("same_as_reference") for c in real["cases"] if "same_as_reference" in c["runtime"]]
     if same:
-        note += f"; fast refinement gives the reference's pose: {all(same)}"
+        note += (
+            f"; fast postprocess gives the reference's inliers and pose (within {REFERENCE_POSE_TOL:g}): {all(same)}"
+        )
     return markdown_table(head, rows, align=True) + "\n\n" + note
 
 
@@ -639,20 +669,13 @@ def main(argv=None) -> None:
     )
     p.add_argument("--points", nargs="+", type=int, default=[20000, 50000])
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2])
-    p.add_argument(
-        "--spin",
-        nargs="+",
-        choices=["off", "on"],
-        default=["on"],
-        help="ONNX Runtime intra-op thread spinning (m23d_infer.graph.ALLOW_SPINNING); both to compare",
-    )
-    p.add_argument(
-        "--arena",
-        nargs="+",
-        choices=["off", "on"],
-        default=["on"],
-        help="real mode: ONNX Runtime's CPU memory arena (m23d_infer.graph.MEMORY_ARENA); both to compare",
-    )
+    switches = {
+        "--spin": "ONNX Runtime intra-op thread spinning (m23d_infer.graph.ALLOW_SPINNING)",
+        "--arena": "real mode: ONNX Runtime's CPU memory arena (m23d_infer.graph.MEMORY_ARENA)",
+        "--malloc": "real mode: the Registrar's glibc malloc thresholds (m23d_infer.memory.TUNE_MALLOC)",
+    }
+    for flag, text in switches.items():
+        p.add_argument(flag, nargs="+", choices=["off", "on"], default=["on"], help=f"{text}; both to compare")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--model", default=None, help="benchmark this ONNX model instead of random-initialised presets")

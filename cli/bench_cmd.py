@@ -42,6 +42,9 @@ def bench(
     arena: List[Spin] = typer.Option(
         [Spin.on], "--arena", help="Real mode: ONNX Runtime's CPU memory arena (both: compare)."
     ),
+    malloc: List[Spin] = typer.Option(
+        [Spin.on], "--malloc", help="Real mode: the Registrar's glibc malloc thresholds (both: compare)."
+    ),
     model: Optional[Path] = typer.Option(None, "--model", help="Benchmark this ONNX model instead."),
     no_eager: bool = typer.Option(False, "--no-eager", help="Skip the PyTorch eager comparison."),
     out: Path = typer.Option(Path("bench_results.json"), "--out", help="JSON results."),
@@ -70,6 +73,8 @@ def bench(
         *map(value, spin),
         "--arena",
         *map(value, arena),
+        "--malloc",
+        *map(value, malloc),
     ]
     paths = (
         ("--image", image),

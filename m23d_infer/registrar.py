@@ -15,6 +15,7 @@ from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
 from m23d_infer.feature_graph import FeatureGraph
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
 from m23d_infer.hypotheses import IMAGE_UP, parse_up, pose_hypotheses
+from m23d_infer.memory import keep_freed_memory
 from m23d_infer.postprocess.color_pose import ColorPose, color_pose
 from m23d_infer.postprocess.depth_pose import depth_points, depth_pose
 from m23d_infer.postprocess.matching import coarse_match, fine_match
@@ -104,7 +105,9 @@ class Registrar:
             input cloud itself is only validated and voxelised (about 100 bytes a point, transient).
 
     One Registrar may be shared by several threads: ``register`` keeps no per-call state on the
-    object and ONNX Runtime sessions may run concurrently.
+    object and ONNX Runtime sessions may run concurrently. The first one in a process raises glibc's
+    malloc thresholds so that a call's large temporaries reuse freed memory (:mod:`m23d_infer.memory`,
+    process-wide; ``m23d_infer.memory.TUNE_MALLOC = False`` before it opts out).
     """
 
     def __init__(
@@ -128,6 +131,7 @@ class Registrar:
             raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
         if num_threads is not None and not _is_int(num_threads):
             raise ConfigError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
+        keep_freed_memory()  # process-wide, once: m23d_infer.memory
         self.model_path = Path(model)
         self.graph = MatcherGraph(self.model_path, providers=providers, num_threads=num_threads)
         self.num_threads = num_threads

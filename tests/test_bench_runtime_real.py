@@ -70,6 +70,7 @@ def _real_args(tmp_path, **changes) -> argparse.Namespace:
         threads=[1],
         spin=["on"],
         arena=["on"],
+        malloc=["on"],
         runs=1,
         warmup=0,
         model=None,
@@ -98,6 +99,20 @@ def test_real_mode_times_every_stage_and_the_reference_gives_the_same_pose(tmp_p
     assert (off["num_inliers"], off["rre_deg"], off["rte_m"]) == (on["num_inliers"], on["rre_deg"], on["rte_m"])
     table = format_real_table({"real": real, "runs": 1})
     assert "synth-sample" in table and "reference" in table and "| arena |" in table.replace("  ", " ")
+
+
+@pytest.mark.slow
+def test_real_mode_compares_the_malloc_thresholds(tmp_path):
+    from m23d_infer.graph import DEFAULT_MODEL_PATH
+
+    if not DEFAULT_MODEL_PATH.is_file() or not (SAMPLE / "image.png").is_file():
+        pytest.skip("no bundled model or sample")
+    real = run_real(_real_args(tmp_path, malloc=["off", "on"], warmup=1))
+    assert [c["malloc"] for c in real["cases"]] == [False, True]
+    off, on = (c["runtime"] for c in real["cases"])
+    assert (off["num_inliers"], off["rre_deg"], off["rte_m"]) == (on["num_inliers"], on["rre_deg"], on["rte_m"])
+    assert on["page_faults_per_call"] < off["page_faults_per_call"]  # the point of the thresholds
+    assert "| malloc |" in format_real_table({"real": real, "runs": 1}).replace("  ", " ")
 
 
 @pytest.mark.slow

@@ -78,6 +78,49 @@ def test_render_draws_the_nearest_point_and_names_it():
     assert (wide.point_index == 1).sum() == 25 and (wide.point_index == 0).sum() == 0
 
 
+def _render_reference(points, colors, T, K, hw, spacing_m, max_splat_px=2, min_depth_m=0.1):
+    """render_cloud's z-buffer by one lexsort of all splat pixels (pixel, depth, row): the first per pixel wins."""
+    h, w = hw
+    cam = points @ T[:3, :3].T + T[:3, 3]
+    front = np.flatnonzero(cam[:, 2] > min_depth_m)
+    cam = cam[front]
+    z = cam[:, 2]
+    u = np.rint(K[0, 0] * cam[:, 0] / z + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * cam[:, 1] / z + K[1, 2]).astype(np.int64)
+    r = np.clip(np.rint(0.5 * (K[0, 0] + K[1, 1]) * spacing_m / (2.0 * z)), 0, max_splat_px).astype(np.int64)
+    lin, zz, ids = [], [], []
+    for k in range(len(front)):
+        for du in range(-r[k], r[k] + 1):
+            for dv in range(-r[k], r[k] + 1):
+                if 0 <= u[k] + du < w and 0 <= v[k] + dv < h:
+                    lin.append((v[k] + dv) * w + u[k] + du)
+                    zz.append(z[k])
+                    ids.append(front[k])
+    index = np.full(h * w, -1, np.int64)
+    lin, zz, ids = np.array(lin), np.array(zz), np.array(ids)
+    order = np.lexsort((ids, zz, lin))
+    lin, ids = lin[order], ids[order]
+    first = np.r_[True, lin[1:] != lin[:-1]]
+    index[lin[first]] = ids[first]
+    return index.reshape(h, w)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_render_equals_the_reference_z_buffer(seed):
+    """Random points with many exact depth ties (depths on a 5 cm grid) and splats of radius 0-2."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
+    pts = np.column_stack([rng.uniform(-1.5, 1.5, (600, 2)), np.round(rng.uniform(-0.5, 4, 600) / 0.05) * 0.05])
+    cols = rng.integers(0, 256, (600, 3), dtype=np.uint8)
+    T = np.eye(4)
+    T[:3, 3] = rng.normal(0, 0.05, 3)
+    view = render_cloud(pts, cols, T, K, (48, 64), spacing_m=0.05)
+    ref = _render_reference(pts, cols, T, K, (48, 64), 0.05)
+    assert np.array_equal(view.point_index, ref)
+    shown = ref >= 0
+    assert np.array_equal(view.rgb[shown], cols[ref[shown]]) and (view.rgb[~shown] == BACKGROUND).all()
+
+
 def test_view_rotations_and_working_size():
     views = view_rotations(90.0, 30.0)
     assert len(views) == 49 and np.allclose(views[0], np.eye(3))
@@ -151,6 +194,30 @@ def test_color_pose_registers_a_textured_room(room, features):
     assert rmse(pts, cp.T_cam_from_cloud, T_gt) < 0.02
     again = color_pose(photo, K_VGA, pts, cols, MatchingConfig(), features)
     assert np.array_equal(again.T_cam_from_cloud, cp.T_cam_from_cloud)  # seeded: bit for bit
+
+
+def test_views_that_show_no_point_skip_the_features_and_change_nothing(room, features, monkeypatch):
+    """The search's empty views (the camera turned away from the cloud) are not run through XFeat: the pose is the
+    same as when every view is."""
+    from m23d_infer.preprocess import render
+
+    pts, cols, T_gt, photo = room
+    calls = []
+    keypoints = features.keypoints
+
+    def counted(image, top_k):
+        calls.append(int((image != render.BACKGROUND).any()))
+        return keypoints(image, top_k)
+
+    monkeypatch.setattr(features, "keypoints", counted)
+    skipped = color_pose(photo, K_VGA, pts, cols, MatchingConfig(), features)
+    n_skipped = len(calls)
+    monkeypatch.setattr(render.RenderedView, "coverage", property(lambda self: 1.0))  # every view looks full
+    calls.clear()
+    every = color_pose(photo, K_VGA, pts, cols, MatchingConfig(), features)
+    assert n_skipped < len(calls) and 0 in calls  # the empty views now reach XFeat
+    assert np.array_equal(skipped.T_cam_from_cloud, every.T_cam_from_cloud)
+    assert (skipped.num_inliers, skipped.num_matches) == (every.num_inliers, every.num_matches)
 
 
 def test_color_pose_rejects_a_cloud_of_another_texture(room, features):

@@ -1,7 +1,8 @@
 """The fast postprocess paths against their references.
 
 * Pose-guided refinement (refine.refine_pose, refine._WindowSearch) against refine._refine_pose_reference and
-  refine._guided_reference: the same matches, similarities and poses, to the bit.
+  refine._guided_reference: the same matches, similarities and poses, to the bit, with the same pose fit
+  (``fit="numpy"``); with OpenCV's fits (the reference's default) the same radii and poses within 1e-6.
 * Fine matching's single-thread-sized products (matching._FINE_GEMM_MAX_MNK) against one product per pair
   (``_FINE_GEMM_MAX_MNK = 0``): the same matches in the same order, scores within float32 rounding.
 """
@@ -116,10 +117,11 @@ def test_refine_pose_equals_the_reference(monkeypatch, cache, chunk):
     for seed, smooth in ((1, False), (4, True)):
         pts, desc, fmap, kk = _scene(seed=seed, smooth=smooth)
         R0, t0 = _pose(rx=0.02, ry=-0.03, tx=0.08, ty=-0.05)
-        a = _refine_pose_reference(R0, t0, kk, fmap, desc, pts, cfg)
+        a = _refine_pose_reference(R0, t0, kk, fmap, desc, pts, cfg, fit="numpy")
         b = refine_pose(R0, t0, kk, fmap, desc, pts, cfg)
         assert a.refined and a.radii == b.radii and a.num_matches == b.num_matches
         assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
+        _assert_close_to_opencvs_fits(_refine_pose_reference(R0, t0, kk, fmap, desc, pts, cfg), b)
 
 
 def test_refine_point_budget_is_an_even_subset_and_both_paths_agree():
@@ -137,7 +139,7 @@ def test_refine_point_budget_is_an_even_subset_and_both_paths_agree():
     assert _same(_guided_reference(fine, R, t, kk, 12, 1, None, 100), search.search(R, t, kk, 12, None, 100))
     cfg = MatchingConfig(refine_radius_px=12, refine_min_radius_px=3, refine_max_points=150)
     R0, t0 = _pose(rx=0.02, ry=-0.03, tx=0.08, ty=-0.05)
-    a = _refine_pose_reference(R0, t0, kk, fmap, desc, pts, cfg)
+    a = _refine_pose_reference(R0, t0, kk, fmap, desc, pts, cfg, fit="numpy")
     b = refine_pose(R0, t0, kk, fmap, desc, pts, cfg)
     assert a.refined and a.radii == b.radii and a.num_matches == b.num_matches == 150
     assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
@@ -202,10 +204,19 @@ def test_blocked_similarity_equals_one_product_per_pair(rows, cols, d):
         np.testing.assert_allclose(out, ref, rtol=0, atol=1e-5 * np.sqrt(d))
 
 
+def _assert_close_to_opencvs_fits(a, b, tol=1e-6):
+    """``b`` (the fast path) against ``a`` (the reference with cv2.solvePnPRefineLM fits): same rounds, rotation
+    (rad) and translation (m) within ``tol``."""
+    assert a.radii == b.radii and a.num_matches == b.num_matches
+    angle = np.arccos(np.clip((np.trace(a.R.T @ b.R) - 1) / 2, -1, 1))
+    assert angle < tol and np.abs(a.t - b.t).max() < tol
+
+
 def _assert_same_refinement(args):
-    a, b = _refine_pose_reference(*args), refine_pose(*args)
+    a, b = _refine_pose_reference(*args, fit="numpy"), refine_pose(*args)
     assert a.radii == b.radii and a.num_matches == b.num_matches
     assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
+    _assert_close_to_opencvs_fits(_refine_pose_reference(*args), b)
     R, t, K_m, img_fine, pcd_fine, points, cfg, stride, dist = args
     fine = _FineInputs.build(img_fine, pcd_fine, points)
     for radius in refine.refine_radii(cfg):

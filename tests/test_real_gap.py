@@ -7,17 +7,73 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from m23d.bench.real_gap import _Thickened, alignment_cm, own_depth_case, own_surface, thin
+from m23d.bench.real_gap import _Thickened, alignment_cm, own_depth_case, own_surface, photo_ncc, pose_fit, thin
 from m23d.train.toy_data import write_box_room_split
 from m23d_infer.dataset import load_pair
 from m23d_infer.evaluate import checked_entries
 
 
 @pytest.fixture(scope="module")
-def pair(tmp_path_factory):
-    meta = write_box_room_split(tmp_path_factory.mktemp("gap"), num_train=1, num_val=1, num_points=4000, seed=3)
-    entries, root = checked_entries(meta / "val.pkl", None, 1, None, None)
+def split(tmp_path_factory):
+    return write_box_room_split(tmp_path_factory.mktemp("gap"), num_train=1, num_val=1, num_points=4000, seed=3)
+
+
+@pytest.fixture(scope="module")
+def pair(split):
+    entries, root = checked_entries(split / "val.pkl", None, 1, None, None)
     return load_pair(entries[0], root, {})
+
+
+def _shifted(T, dx):
+    out = np.array(T, np.float64)
+    out[0, 3] += dx
+    return out
+
+
+def _painted(pair):
+    """The pair with a colour texture on its cloud and, as its photo, that cloud rendered under the ground truth."""
+    from m23d_infer.preprocess.render import point_spacing, render_cloud
+
+    p = np.asarray(pair.cloud, np.float64)
+    stripes = (np.floor(p / 0.15).astype(int).sum(axis=1) % 2) * 150 + 50  # a 15 cm 3-D checkerboard
+    rgba = np.column_stack([stripes, 255 - stripes, stripes, np.full(len(p), 255)]).astype(np.uint8)
+    view = render_cloud(p, rgba[:, :3], pair.T_cam_from_cloud, pair.K, pair.image.shape[:2], point_spacing(p))
+    return replace(pair, cloud_colors=rgba, image=view.rgb)
+
+
+def test_photo_fit_is_highest_under_the_pose_the_photo_was_taken_from(pair):
+    painted = _painted(pair)
+    right = photo_ncc(painted, painted.T_cam_from_cloud)
+    assert right > 0.5  # below 1: the 160 px photo is compared at PHOTO_FIT_WIDTH (320 px), with its own splats
+    assert all(photo_ncc(painted, _shifted(painted.T_cam_from_cloud, dx)) < 0.2 for dx in (0.02, 0.1))
+
+
+def test_pose_fit_compares_the_record_poses_with_the_ground_truth(split, pair, tmp_path, capsys):
+    import json
+
+    T_est = _shifted(pair.T_cam_from_cloud, 0.05)
+    rec = {
+        "pairs": [
+            {
+                "image_file": pair.image_file,
+                "cloud_file": pair.cloud_file,
+                "T_est": T_est.tolist(),
+                "rmse": 0.05,
+                "registered": False,
+                "registrar_success": True,
+            }
+        ]
+    }
+    (tmp_path / "rec.json").write_text(json.dumps(rec))
+    assert pose_fit(str(split / "val.pkl"), 1, None, str(tmp_path / "rec.json"), str(tmp_path / "out.json")) == 0
+    row = json.loads((tmp_path / "out.json").read_text())["pairs"][0]
+    assert row["group"] == "accepted wrong" and "photo_gt" not in row  # the toy cloud has no colours
+    assert row["depth_gt_cm"] == pytest.approx(alignment_cm(pair)) and row["depth_est_cm"] > row["depth_gt_cm"]
+    assert "accepted wrong" in capsys.readouterr().out
+    rec["pairs"][0]["image_file"] = "other.png"
+    (tmp_path / "rec.json").write_text(json.dumps(rec))
+    with pytest.raises(SystemExit, match="same --every"):
+        pose_fit(str(split / "val.pkl"), 1, None, str(tmp_path / "rec.json"))
 
 
 def test_alignment_is_zero_for_the_own_surface_and_follows_a_shift(pair):

@@ -129,6 +129,8 @@ class _Views:
 
     def pose(self, T: np.ndarray) -> _Posed:
         view = render_cloud(self.points, self.colors, T, self.K, self.hw, self.spacing)
+        if view.coverage == 0:  # no point in sight: no keypoint could name one (most of the search's views)
+            return _Posed(None, 0, 0)
         kp = self.features.keypoints(view.rgb, self.top_k)
         i, j = mutual_matches(self.keypoints.descriptors, kp.descriptors, self.pnp_cfg.color_min_cosine)
         xy = kp.xy[j].astype(np.int64)
@@ -137,7 +139,11 @@ class _Views:
         i, j, ids = i[shown], j[shown], ids[shown]
         if len(i) == 0:
             return _Posed(None, 0, 0)
-        pnp = solve_pnp(self.keypoints.xy[i], self.points[ids], self.K, None, self.pnp_cfg, self.seed)
+        # no mirror check: the matched points were drawn in front of this view's camera, and on the real val pairs
+        # the check never changed a view's verdict (docs/BENCHMARKS.md, *The colour pose's speed*)
+        pnp = solve_pnp(
+            self.keypoints.xy[i], self.points[ids], self.K, None, self.pnp_cfg, self.seed, check_mirror=False
+        )
         if not pnp.success:
             return _Posed(None, 0, len(i))
         cos = np.einsum("kd,kd->k", self.keypoints.descriptors[i], kp.descriptors[j])

@@ -17,9 +17,11 @@ the model input (the frame of ``K``), (u, v) integer = pixel centre.
 
 Implementation: the window search is :class:`_WindowSearch` (BLAS products per tile, the near-maxima
 re-scored exactly, windows reused across radii) and the fits' inlier test projects in numpy where that
-cannot change it (:func:`_close`). Both give the reference's matches, similarities and pose to the bit
-(:func:`_guided_reference`, :func:`_refine_pose_reference`; tests/test_postprocess_fast.py), at about a
-quarter of its CPU time on the real TUM frame (``python -m m23d.bench.profile_refine``).
+cannot change it (:func:`_close`). Both give the reference's matches and similarities to the bit
+(:func:`_guided_reference`; tests/test_postprocess_fast.py). Without distortion the fits are
+:func:`m23d_infer.postprocess.pose_fit.fit_pose` (the minimum ``cv2.solvePnPRefineLM`` stops near, in about
+two thirds of its time): the same pose to the bit as :func:`_refine_pose_reference` with ``fit="numpy"``, and
+within 1e-6 of it with OpenCV's fits (its default). ``python -m m23d.bench.profile_refine`` times both.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 
 from m23d_infer.config import MatchingConfig
 from m23d_infer.postprocess.matching import SINGLE_THREAD_GEMM_MNK
+from m23d_infer.postprocess.pose_fit import fit_pose
 
 __all__ = ["RefinedPose", "refine_pose", "refine_radii", "guided_matches"]
 
@@ -382,9 +385,11 @@ def _close(obj, pix, rvec, tvec, K, dist, limit: float, fast: bool) -> np.ndarra
 
 
 def _refine(
-    fine: _FineInputs, R, t, K, cfg: MatchingConfig, stride: int, dist, search, fast: bool = True
+    fine: _FineInputs, R, t, K, cfg: MatchingConfig, stride: int, dist, search, fast: bool = True, fit: str = "numpy"
 ) -> RefinedPose:
-    """The rounds of :func:`refine_pose`, matching by ``search(R, t, K, radius, dist, max_points)``."""
+    """The rounds of :func:`refine_pose`, matching by ``search(R, t, K, radius, dist, max_points)``; the pose fits
+    by :func:`m23d_infer.postprocess.pose_fit.fit_pose` (``fit="numpy"``, without distortion) or by
+    ``cv2.solvePnPRefineLM`` (``"opencv"``, and always with distortion)."""
     rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
     tvec = np.asarray(t, np.float64).reshape(3, 1)
     done, count = [], 0
@@ -399,7 +404,10 @@ def _refine(
             close = _close(obj, pix, r_new, t_new, K, dist, cfg.refine_inlier_factor * radius, fast)
             if close.sum() < MIN_REFINE_MATCHES:
                 break
-            r_new, t_new = cv2.solvePnPRefineLM(obj[close], pix[close], K, dist, r_new, t_new, _LM_CRITERIA)
+            if fit == "numpy" and dist is None:
+                r_new, t_new = fit_pose(obj[close], pix[close], r_new, t_new, K)
+            else:
+                r_new, t_new = cv2.solvePnPRefineLM(obj[close], pix[close], K, dist, r_new, t_new, _LM_CRITERIA)
         if not (np.isfinite(r_new).all() and np.isfinite(t_new).all()):
             break
         rvec, tvec, count = r_new, t_new, len(idx)
@@ -424,7 +432,7 @@ def refine_pose(
     Args: as :func:`guided_matches`; ``cfg`` gives the radii (:func:`refine_radii`) and
     ``refine_inlier_factor``. Returns the input pose unchanged when refinement is off, or the pose
     after the last round that had at least ``MIN_REFINE_MATCHES`` matches and stayed finite.
-    The same pose, to the bit, as :func:`_refine_pose_reference` (tests/test_postprocess_refine.py).
+    The same pose, to the bit, as :func:`_refine_pose_reference` with ``fit="numpy"`` (tests/test_postprocess_fast.py).
     """
     K = np.asarray(K, np.float64)
     radii = refine_radii(cfg)
@@ -437,13 +445,15 @@ def refine_pose(
 
 
 def _refine_pose_reference(
-    R, t, K, img_fine, pcd_fine, points, cfg: MatchingConfig, stride: int = 1, dist=None
+    R, t, K, img_fine, pcd_fine, points, cfg: MatchingConfig, stride: int = 1, dist=None, fit: str = "opencv"
 ) -> RefinedPose:
-    """:func:`refine_pose` with the reference window search (:func:`_guided_reference`); for the tests."""
+    """:func:`refine_pose` with the reference window search (:func:`_guided_reference`), OpenCV's inlier test and
+    by default OpenCV's pose fit (``fit="numpy"``: the fast path's, so that the two give the same pose to the bit);
+    for the tests and the benchmarks."""
     K = np.asarray(K, np.float64)
     fine = _FineInputs.build(img_fine, pcd_fine, points)
 
     def search(R_, t_, K_, radius, dist_, max_points):
         return _guided_reference(fine, R_, t_, K_, radius, stride, dist_, max_points)
 
-    return _refine(fine, R, t, K, cfg, stride, dist, search, fast=False)
+    return _refine(fine, R, t, K, cfg, stride, dist, search, fast=False, fit=fit)

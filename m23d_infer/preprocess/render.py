@@ -73,22 +73,27 @@ def render_cloud(
     front, z, u, v, r = front[near], z[near], u[near], v[near], r[near]
     lin_parts, z_parts, id_parts = [], [], []
     for radius in np.unique(r):
-        sel = r == radius
+        sel = np.flatnonzero(r == radius)
+        us, vs, zs, ids = u[sel], v[sel], z[sel], front[sel]
         for du in range(-radius, radius + 1):
             for dv in range(-radius, radius + 1):
-                uu, vv = u[sel] + du, v[sel] + dv
-                inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+                uu, vv = us + du, vs + dv
+                inside = np.flatnonzero((uu >= 0) & (uu < w) & (vv >= 0) & (vv < h))
                 lin_parts.append(vv[inside] * w + uu[inside])
-                z_parts.append(z[sel][inside])
-                id_parts.append(front[sel][inside])
+                z_parts.append(zs[inside])
+                id_parts.append(ids[inside])
     index = np.full(h * w, -1, np.int64)
     if lin_parts:
+        # per pixel the nearest point, ties to the lower row: the least depth, then the least row among those
         lin, zz, ids = np.concatenate(lin_parts), np.concatenate(z_parts), np.concatenate(id_parts)
-        order = np.lexsort((ids, zz, lin))  # per pixel: nearest first (ties: lower row)
-        lin, ids = lin[order], ids[order]
-        first = np.ones(len(lin), bool)
-        first[1:] = lin[1:] != lin[:-1]
-        index[lin[first]] = ids[first]
+        nearest = np.full(h * w, np.inf)
+        np.minimum.at(nearest, lin, zz)
+        tied = np.flatnonzero(zz == nearest[lin])
+        none = np.iinfo(np.int64).max
+        first = np.full(h * w, none)
+        np.minimum.at(first, lin[tied], ids[tied])
+        drawn = first < none
+        index[drawn] = first[drawn]
     rgb = np.full((h * w, 3), BACKGROUND, np.uint8)
     shown = index >= 0
     rgb[shown] = np.asarray(colors, np.uint8)[index[shown]]

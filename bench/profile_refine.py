@@ -79,6 +79,7 @@ def profile(args_refine: tuple, runs: int) -> dict:
     import cv2
 
     from m23d.bench.runtime import REFERENCE_POSE_TOL
+    from m23d_infer.metrics import rotation_error_deg
     from m23d_infer.postprocess import refine
 
     clock = _Clock()
@@ -131,9 +132,8 @@ def profile(args_refine: tuple, runs: int) -> dict:
         for owner, name, f in saved:
             setattr(owner, name, f)
     a, b = poses["reference"], poses["fast"]
-    angle = float(np.arccos(np.clip((np.trace(a.R.T @ b.R) - 1) / 2, -1, 1)))
     same = bool(
-        angle < REFERENCE_POSE_TOL
+        np.radians(rotation_error_deg(b.R, a.R)) < REFERENCE_POSE_TOL
         and np.abs(a.t - b.t).max() < REFERENCE_POSE_TOL
         and a.radii == b.radii
         and a.num_matches == b.num_matches

@@ -129,10 +129,11 @@ def _metrics(reg, T_gt, cloud, pair):
     return pair_metrics(reg.pixels, reg.points, T, T_gt, cloud, np.nan_to_num(pair.depth, nan=0.0), pair.K)
 
 
-def photo_ncc(pair, T_cam_from_cloud: np.ndarray, width: int = PHOTO_FIT_WIDTH) -> float:
-    """Normalised cross-correlation of the gradient magnitudes of the photo and of the pair's coloured cloud
-    rendered under ``T_cam_from_cloud`` (:func:`m23d_infer.preprocess.render.render_cloud`, ``width`` px wide),
-    over the pixels the rendering covers (eroded by one pixel, so the splats' edges do not count)."""
+def photo_ncc(pair, poses: list[np.ndarray], width: int = PHOTO_FIT_WIDTH) -> list[float]:
+    """Per pose (camera-from-cloud 4x4) the normalised cross-correlation of the gradient magnitudes of the photo
+    and of the pair's coloured cloud rendered under it (:func:`m23d_infer.preprocess.render.render_cloud`,
+    ``width`` px wide), over the pixels the rendering covers (eroded by one pixel, so the splats' edges do not
+    count). The cloud's colours, spacing and the photo's gradients are computed once for all the poses."""
     import cv2
 
     from m23d_infer.postprocess.color_pose import _resize, _scaled_K, working_size
@@ -140,18 +141,23 @@ def photo_ncc(pair, T_cam_from_cloud: np.ndarray, width: int = PHOTO_FIT_WIDTH) 
 
     known = pair.cloud_colors[:, 3] > 0
     points, colors = pair.cloud[known], pair.cloud_colors[known, :3]
+    spacing = point_spacing(points)
     hw = working_size(pair.image.shape[:2], width)
     K = _scaled_K(pair.K, pair.image.shape[:2], hw)
-    view = render_cloud(points, colors, T_cam_from_cloud, K, hw, point_spacing(points))
-    shown = cv2.erode((view.point_index >= 0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
 
     def gradient(rgb):
         grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        return np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))[shown].astype(np.float64)
+        return np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)).astype(np.float64)
 
-    a, b = gradient(_resize(pair.image, hw)), gradient(view.rgb)
-    a, b = a - a.mean(), b - b.mean()
-    return float((a * b).sum() / (np.sqrt((a * a).sum() * (b * b).sum()) + 1e-12))
+    photo = gradient(_resize(pair.image, hw))
+    out = []
+    for T in poses:
+        view = render_cloud(points, colors, T, K, hw, spacing)
+        shown = cv2.erode((view.point_index >= 0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        a, b = photo[shown], gradient(view.rgb)[shown]
+        a, b = a - a.mean(), b - b.mean()
+        out.append(float((a * b).sum() / (np.sqrt((a * a).sum() * (b * b).sum()) + 1e-12)))
+    return out
 
 
 def pose_fit(metadata: str, every: int, limit: int | None, record: str, out: str | None = None) -> int:
@@ -173,7 +179,7 @@ def pose_fit(metadata: str, every: int, limit: int | None, record: str, out: str
         )
         row["depth_gt_cm"], row["depth_est_cm"] = alignment_cm(pair), alignment_cm(pair, T_est)
         if pair.cloud_colors is not None:
-            row["photo_gt"], row["photo_est"] = photo_ncc(pair, pair.T_cam_from_cloud), photo_ncc(pair, T_est)
+            row["photo_gt"], row["photo_est"] = photo_ncc(pair, [pair.T_cam_from_cloud, T_est])
         groups[row["group"]].append(row)
         rows_out.append(row)
     rows = []

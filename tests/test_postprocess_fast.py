@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from m23d_infer.config import MatchingConfig
+from m23d_infer.metrics import rotation_error_deg
 from m23d_infer.postprocess import matching, refine
 from m23d_infer.postprocess.refine import _FineInputs, _guided_reference, _refine_pose_reference, refine_pose
 
@@ -208,8 +209,7 @@ def _assert_close_to_opencvs_fits(a, b, tol=1e-6):
     """``b`` (the fast path) against ``a`` (the reference with cv2.solvePnPRefineLM fits): same rounds, rotation
     (rad) and translation (m) within ``tol``."""
     assert a.radii == b.radii and a.num_matches == b.num_matches
-    angle = np.arccos(np.clip((np.trace(a.R.T @ b.R) - 1) / 2, -1, 1))
-    assert angle < tol and np.abs(a.t - b.t).max() < tol
+    assert np.radians(rotation_error_deg(b.R, a.R)) < tol and np.abs(a.t - b.t).max() < tol
 
 
 def _assert_same_refinement(args):

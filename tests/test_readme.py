@@ -29,14 +29,20 @@ def _env() -> dict:
     return env
 
 
+def _bash(command: str) -> subprocess.CompletedProcess:
+    """Run a README shell command from the repository root with the venv's tools; it must exit 0."""
+    res = subprocess.run(["bash", "-c", command], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    return res
+
+
 def test_main_job_command_registers_the_sample():
     command = _code_block("The main job", "bash")
     assert command.startswith("m23d register ")
     outputs = [ROOT / name for name in re.findall(r"--(?:overlay|json) (\S+)", command)]
     kept = {p: p.read_bytes() for p in outputs if p.is_file()}  # a user's own file of that name survives the test
     try:
-        res = subprocess.run(["bash", "-c", command], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
-        assert res.returncode == 0, res.stderr
+        res = _bash(command)
         result = json.loads(res.stdout)
         assert result["success"], result["reason"]
         assert all(p.is_file() and p.stat().st_size > 0 for p in outputs)
@@ -51,8 +57,7 @@ def test_main_job_command_registers_the_sample():
 def test_rgbd_command_registers_the_sample_with_its_depth():
     command = _code_block("RGB-D frames", "bash")
     assert command.startswith("m23d register ") and "--depth-pose" in command
-    res = subprocess.run(["bash", "-c", command], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    res = _bash(command)
     result = json.loads(res.stdout)
     assert result["success"] and result["pose_source"] != "image" and result["depth_fitness"] > 0
 
@@ -65,8 +70,7 @@ def test_color_command_registers_the_real_photo_right():
 
     command = _code_block("Photos and coloured clouds", "bash")
     assert command.startswith("m23d register ") and "--color-pose" in command
-    res = subprocess.run(["bash", "-c", command], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    res = _bash(command)
     result = json.loads(res.stdout)
     assert result["success"] and result["pose_source"] in ("color", "image+color")
     example = ROOT / "examples" / "tum-color"
@@ -92,8 +96,7 @@ def test_batch_example_registers_the_manifest(tmp_path):
     assert first.startswith("m23d register-batch examples/batch.csv -o results.jsonl")
     out = tmp_path / "results.jsonl"
     command = first.replace("-o results.jsonl", f"-o {out}")
-    res = subprocess.run(["bash", "-c", command], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    _bash(command)
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert sorted(line["id"] for line in lines) == ["sample-a", "sample-b"]
     assert all(line["error"] is None and "T_cam_from_cloud" in line for line in lines)

@@ -43,9 +43,11 @@ def _painted(pair):
 
 def test_photo_fit_is_highest_under_the_pose_the_photo_was_taken_from(pair):
     painted = _painted(pair)
-    right = photo_ncc(painted, painted.T_cam_from_cloud)
+    T = painted.T_cam_from_cloud
+    right, *shifted = photo_ncc(painted, [T, _shifted(T, 0.02), _shifted(T, 0.1)])
     assert right > 0.5  # below 1: the 160 px photo is compared at PHOTO_FIT_WIDTH (320 px), with its own splats
-    assert all(photo_ncc(painted, _shifted(painted.T_cam_from_cloud, dx)) < 0.2 for dx in (0.02, 0.1))
+    assert all(v < 0.2 for v in shifted)
+    assert photo_ncc(painted, [_shifted(T, 0.1)]) == shifted[1:]  # each pose scored alone as among others
 
 
 def test_pose_fit_compares_the_record_poses_with_the_ground_truth(split, pair, tmp_path, capsys):

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from m23d_infer.errors import ImageAspectError, InputShapeError
-from m23d_infer.preprocess.validate import validate_intrinsics
+from m23d_infer.preprocess.validate import input_array, validate_intrinsics
 
 __all__ = [
     "PreparedImage",
@@ -65,12 +65,7 @@ class PreparedImage:
 
 def _image_array(image) -> np.ndarray:
     """``np.asarray(image)``; InputShapeError for None or what is no array (e.g. a ragged nested list)."""
-    if image is None:
-        raise InputShapeError("the image is None (was the file read?)")
-    try:
-        return np.asarray(image)
-    except (TypeError, ValueError) as exc:
-        raise InputShapeError(f"the image is not an array: {exc}") from None
+    return input_array(image, "the image is None (was the file read?)", "the image is")
 
 
 def to_float_image(image) -> np.ndarray:

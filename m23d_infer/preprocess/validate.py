@@ -92,6 +92,17 @@ def validate_intrinsics(K, image_hw: tuple[int, int], margin: float = PRINCIPAL_
     return k
 
 
+def input_array(value, if_none: str, subject: str) -> np.ndarray:
+    """``np.asarray(value)`` of a user's input; InputShapeError with ``if_none`` for None, and "``subject`` not an
+    array: ..." for what numpy cannot make an array of (e.g. a ragged nested list)."""
+    if value is None:
+        raise InputShapeError(if_none)
+    try:
+        return np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise InputShapeError(f"{subject} not an array: {exc}") from None
+
+
 def validate_colors(colors, num_points: int) -> tuple[np.ndarray, np.ndarray]:
     """Check per-point colours -> ((N, 3) uint8 RGB, (N,) bool: the point has a colour).
 
@@ -101,12 +112,9 @@ def validate_colors(colors, num_points: int) -> tuple[np.ndarray, np.ndarray]:
     Raises:
         InputShapeError: None, not (N, 3|4), a row count other than the cloud's, non-finite, or out of range.
     """
-    if colors is None:
-        raise InputShapeError("the cloud's colours are None; pass (N, 3) uint8 RGB, one row per point")
-    try:
-        c = np.asarray(colors)
-    except (TypeError, ValueError) as exc:
-        raise InputShapeError(f"the cloud's colours are not an array: {exc}") from None
+    c = input_array(
+        colors, "the cloud's colours are None; pass (N, 3) uint8 RGB, one row per point", "the cloud's colours are"
+    )
     if c.ndim != 2 or c.shape[1] not in (3, 4):
         raise InputShapeError(f"the cloud's colours must be (N, 3) RGB or (N, 4) RGBA, got shape {c.shape}")
     if num_points >= 0 and len(c) != num_points:
@@ -148,12 +156,7 @@ def validate_cloud(
             fewer than ``min_points`` finite points, all points identical, or
             coordinates beyond ``MAX_COORDINATE``.
     """
-    if points is None:
-        raise InputShapeError("the point cloud is None; pass an (N, 3) array of x, y, z in metres")
-    try:
-        p = np.asarray(points)
-    except (TypeError, ValueError) as exc:
-        raise InputShapeError(f"the point cloud is not an array: {exc}") from None
+    p = input_array(points, "the point cloud is None; pass an (N, 3) array of x, y, z in metres", "the point cloud is")
     if not np.issubdtype(p.dtype, np.number) or np.issubdtype(p.dtype, np.complexfloating):
         raise InputShapeError(f"the point cloud must be numeric, got dtype {p.dtype}")
     if p.ndim != 2:

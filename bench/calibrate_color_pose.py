@@ -17,9 +17,11 @@ the subsets given (seeded), for which any pose is wrong. A record keeps the colo
 whether a pose was found, its RMSE against the ground truth (inf when mismatched) and the seconds.
 
 With ``--with-depth`` each pair is registered with ``depth_pose`` and ``color_pose`` together, and the limit on the
-two poses' RMSE to each other (``rgbd_color_agreement_m``) is chosen the same way (``AGREEMENT_GRID``); in
-``bench/results/rgbd_color_calibration.json`` the TUM records, registered as a val subset of their own without
-mismatched pairs, were relabelled ``test``.
+two poses' RMSE to each other (``rgbd_color_agreement_m``) is chosen the same way (``AGREEMENT_GRID``). In
+``bench/results/rgbd_color_calibration.json`` (the RGB-D pose with its coloured ICP) the TUM records come from
+``--test tum=datasets/real/metadata/val.pkl:3 --no-test-mismatched`` (beside a one-pair ``--val`` subset, dropped
+when the records were merged); in ``rgbd_color_calibration_geometric.json`` (before the coloured ICP) they were
+registered as a val subset of their own without mismatched pairs and relabelled ``test``.
 
 The rule accepts a pose with at least ``color_min_inliers`` inliers. On the *val* records the chosen threshold is, of
 those at which at most ``--max-false-success`` (2 %) of the mismatched pairs and at most ``--max-wrong`` (5 %) of

@@ -5,6 +5,8 @@
     python bench/real_gap.py thickness --metadata datasets/synth-v1w/metadata/val.pkl --every 15 --sigmas 0,0.01,0.02
     python bench/real_gap.py thickness --metadata datasets/real/metadata/val_kitchen.pkl --every 2 --sigmas 0 --thin 48
     python bench/real_gap.py pose-fit --metadata datasets/real/metadata/val.pkl --every 3 --record color.json
+    python bench/real_gap.py color-icp --metadata datasets/real/metadata/val_kitchen.pkl --every 1 --record rgbd.json \
+        --setting 0.02,0.04,0.968 --setting 0.02,0.04,0.99
 
 - ``align``: how far the stored cloud, moved into the camera by its ground truth, lies from the surface that the
   image's own depth shows: the median distance (cm) from its points in the view to the back-projected depth. A
@@ -23,6 +25,10 @@
   under each), per pair, summarised for the accepted right, the accepted wrong and the rejected pairs. A colour
   pose never sees the depth, so the depth is an independent judge of it; the photo is not (the pose was fitted
   to it), but the ground truth should fit it best where the ground truth is right.
+- ``color-icp``: the coloured ICP (:func:`m23d_infer.postprocess.color_icp.refine_with_colors`) run again from each
+  pose of an ``m23d eval --depth-pose --out`` record made *without* the clouds' colours, once per ``--setting
+  VOXEL,DISTANCE,GEOMETRIC_WEIGHT``: how many accepted and rejected poses are right before and after, how many turn
+  right or wrong, and the median RMSE (m). The verdict is the geometric ICP's, so the accepted set does not change.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ from m23d.data.prepare import backproject_image
 from m23d_infer import Registrar
 from m23d_infer.dataset import load_pair
 from m23d_infer.evaluate import checked_entries, evaluate
-from m23d_infer.metrics import pair_metrics
+from m23d_infer.metrics import MetricConfig, pair_metrics
 from m23d_infer.preprocess.pyramid import voxel_downsample
 from m23d_infer.prior import from_frame, to_frame
 from m23d_infer.tables import text_table
@@ -48,6 +54,8 @@ from m23d_infer.tables import text_table
 ALIGN_CLOUD_STEP = 10
 #: ``pose-fit`` renders the coloured cloud this many pixels wide (the colour pose's refinement width).
 PHOTO_FIT_WIDTH = 320
+#: RMSE (m) under which a pose is right (the published RR threshold).
+RIGHT_M = MetricConfig.rmse_threshold
 #: ``--thin`` voxelises at this size (m) first, so the neighbourhoods cost the same whatever the cloud's density.
 THIN_VOXEL_M = 0.02
 
@@ -164,15 +172,8 @@ def pose_fit(metadata: str, every: int, limit: int | None, record: str, out: str
     """The ``pose-fit`` measurement (module docstring); prints the table, returns 0."""
     import json
 
-    pairs_rec = json.loads(Path(record).read_text())["pairs"]
     rows_out, groups = [], {"accepted right": [], "accepted wrong": [], "rejected": []}
-    for k, pair in enumerate(_pairs(metadata, every, limit)):
-        rec = pairs_rec[k]
-        if (rec["image_file"], rec["cloud_file"]) != (pair.image_file, pair.cloud_file):
-            raise SystemExit(f"{record}: pair {k} is {rec['image_file']}, not {pair.image_file}: same --every?")
-        T_est = np.asarray(rec.get("T_est") or np.full((4, 4), np.nan), np.float64)
-        if not np.isfinite(T_est).all():
-            continue
+    for pair, rec, T_est in _recorded_poses(metadata, every, limit, record):
         row = {"image_file": pair.image_file, "rmse": rec["rmse"]}
         row["group"] = (
             "rejected" if not rec["registrar_success"] else "accepted right" if rec["registered"] else "accepted wrong"
@@ -204,9 +205,75 @@ def pose_fit(metadata: str, every: int, limit: int | None, record: str, out: str
     return 0
 
 
+def _recorded_poses(metadata: str, every: int, limit: int | None, record: str):
+    """(pair, its record) for every pair of the split whose record holds a finite pose (same order as the record)."""
+    import json
+
+    pairs_rec = json.loads(Path(record).read_text())["pairs"]
+    for k, pair in enumerate(_pairs(metadata, every, limit)):
+        rec = pairs_rec[k]
+        if (rec["image_file"], rec["cloud_file"]) != (pair.image_file, pair.cloud_file):
+            raise SystemExit(f"{record}: pair {k} is {rec['image_file']}, not {pair.image_file}: same --every?")
+        T_est = np.asarray(rec.get("T_est") or np.full((4, 4), np.nan), np.float64)
+        if np.isfinite(T_est).all():
+            yield pair, rec, T_est
+
+
+def color_icp(metadata: str, every: int, limit: int | None, record: str, settings: list[str]) -> int:
+    """The ``color-icp`` measurement (module docstring); prints the table, returns 0."""
+    from m23d_infer.config import PatchConfig
+    from m23d_infer.metrics import rmse
+    from m23d_infer.postprocess.color_icp import refine_with_colors
+    from m23d_infer.postprocess.depth_pose import depth_pixels, depth_points
+
+    parsed = [tuple(float(x) for x in s.split(",")) for s in settings]
+    if any(len(s) != 3 for s in parsed):
+        raise SystemExit("--setting is VOXEL,DISTANCE,GEOMETRIC_WEIGHT, e.g. 0.02,0.04,0.968")
+    max_depth = PatchConfig().max_depth
+    runs: list[tuple[bool, float, list[float]]] = []  # (accepted, RMSE before, RMSE after per setting)
+    for pair, rec, T_est in _recorded_poses(metadata, every, limit, record):
+        if pair.cloud_colors is None:
+            raise SystemExit(f"{pair.cloud_file} has no colours: run `m23d data colors ROOT --split SPLIT`")
+        v, u = depth_pixels(pair.depth, max_depth)
+        cam = depth_points(pair.depth, pair.K, max_depth)
+        known = pair.cloud_colors[:, 3] > 0
+        after = []
+        for voxel, distance, weight in parsed:
+            ref = refine_with_colors(
+                T_est, cam, pair.image[v, u], pair.cloud[known], pair.cloud_colors[known, :3], voxel, distance, weight
+            )
+            after.append(rmse(pair.cloud, ref.T_cam_from_cloud, pair.T_cam_from_cloud))
+        runs.append((bool(rec["registrar_success"]), float(rec["rmse"]), after))
+    rows = []
+    for i, setting in enumerate(settings):
+        for name, accepted in (("accepted", True), ("rejected", False)):
+            sel = [r for r in runs if r[0] == accepted]
+            if not sel:
+                continue
+            before = np.array([r[1] for r in sel]) < RIGHT_M
+            now = np.array([r[2][i] for r in sel]) < RIGHT_M
+            rmse_before = np.median([r[1] for r in sel])
+            rmse_after = np.median([r[2][i] for r in sel])
+            rows.append(
+                [
+                    setting,
+                    name,
+                    str(len(sel)),
+                    f"{before.sum()} -> {now.sum()}",
+                    str((~before & now).sum()),
+                    str((before & ~now).sum()),
+                    f"{rmse_before:.3f} -> {rmse_after:.3f}",
+                ]
+            )
+    head = ["voxel, distance, weight", "poses", "n", "right", "turned right", "turned wrong", "median RMSE (m)"]
+    print(text_table(head, rows))
+    print(f"\n{metadata} every {every}th, poses from {record}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=("align", "own-depth", "thickness", "pose-fit"))
+    p.add_argument("what", choices=("align", "own-depth", "thickness", "pose-fit", "color-icp"))
     p.add_argument("--metadata", required=True)
     p.add_argument("--every", type=int, default=15)
     p.add_argument("--limit", type=int, default=None)
@@ -216,13 +283,18 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0, help="own-depth: the random rigid transforms")
     p.add_argument("--frame", choices=OWN_FRAMES, default="random", help="own-depth: the frame of the cloud")
-    p.add_argument("--record", default=None, help="pose-fit: an `m23d eval --out` record of the same pairs")
+    p.add_argument("--record", default=None, help="pose-fit, color-icp: an `m23d eval --out` record of the same pairs")
+    p.add_argument("--setting", action="append", default=[], help="color-icp: VOXEL,DISTANCE,GEOMETRIC_WEIGHT")
     p.add_argument("--out", default=None, help="pose-fit: write the per-pair figures (JSON) here")
     args = p.parse_args(argv)
     if args.what == "pose-fit":
         if not args.record:
             p.error("pose-fit needs --record (an `m23d eval ... --out` file with per-pair poses)")
         return pose_fit(args.metadata, args.every, args.limit, args.record, args.out)
+    if args.what == "color-icp":
+        if not args.record or not args.setting:
+            p.error("color-icp needs --record (an `m23d eval --depth-pose --out` file) and at least one --setting")
+        return color_icp(args.metadata, args.every, args.limit, args.record, args.setting)
     if args.what == "align":
         cm = [alignment_cm(pair) for pair in _pairs(args.metadata, args.every, args.limit)]
         print(

@@ -102,7 +102,10 @@ def register(
     depth: Optional[Path] = typer.Option(None, "--depth", help="Optional depth PNG of the image."),
     depth_scale: float = typer.Option(1000.0, "--depth-scale", help="Depth units per metre (1000 = mm)."),
     depth_pose: bool = typer.Option(
-        False, "--depth-pose", help="With --depth: the RGB-D pose (the depth registered to the cloud, FPFH + ICP)."
+        False,
+        "--depth-pose",
+        help="With --depth: the RGB-D pose (the depth registered to the cloud, FPFH + ICP; with a coloured cloud "
+        "it ends with a coloured ICP).",
     ),
     color_pose: bool = typer.Option(
         False,
@@ -172,7 +175,7 @@ def register(
         raise fail("--depth-pose registers the image's depth to the cloud: add --depth DEPTH.png")
     if (depth_pose or color_pose) and search:
         raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
-    colors = read_cloud_colors(cloud) if color_pose else None
+    colors = read_cloud_colors(cloud) if color_pose or depth_pose else None  # --depth-pose: its coloured ICP
     if color_pose and colors is None:
         raise fail(f"--color-pose needs a coloured cloud, and {cloud} has no colours (a PLY with red/green/blue)")
     if search and init_pose is not None:
@@ -187,7 +190,9 @@ def register(
     if depth_pose:
         found["depth_pose"] = True
     if color_pose:
-        found.update(color_pose=True, cloud_colors=colors)
+        found["color_pose"] = True
+    if colors is not None:
+        found["cloud_colors"] = colors
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
         result = registrar.register(img, pts, K, depth=dep, dist=dist, **found)

@@ -18,6 +18,7 @@ def make_engine(
     address: Optional[str],
     depth_pose: bool = False,
     color_pose: bool = False,
+    cloud_colors: bool = False,
 ):
     """The engine the options ask for: sequential (neither --workers nor --address) or Ray."""
     from m23d_infer.batch import RegistrarSpec, SequentialEngine
@@ -32,6 +33,7 @@ def make_engine(
         seed=seed,
         depth_pose=depth_pose,
         color_pose=color_pose,
+        cloud_colors=cloud_colors,
     )
     if workers is None and address is None:
         return SequentialEngine(spec)

@@ -39,6 +39,12 @@ def eval_command(
         "--color-pose",
         help="The colour pose: match the image to renderings of the coloured cloud (colours from m23d data colors).",
     ),
+    cloud_colors: bool = typer.Option(
+        False,
+        "--cloud-colors",
+        help="Pass the clouds' colours (m23d data colors) without --color-pose too: --depth-pose ends with a "
+        "coloured ICP.",
+    ),
     root: Optional[Path] = typer.Option(None, "--root", help="Data root (default: next to the metadata)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N pairs."),
     every: int = typer.Option(1, "--every", help="Only every K-th pair (an even subsample of all scenes)."),
@@ -102,14 +108,17 @@ def eval_command(
         from m23d.cli.batch_cmd import make_engine
         from m23d_infer.batch import evaluate_batch
 
-        with make_engine(model, threads, 0, workers, address, depth_pose, color_pose) as engine:
-            report = evaluate_batch(metadata, engine, depth_pose=depth_pose, color_pose=color_pose, **options)
+        with make_engine(model, threads, 0, workers, address, depth_pose, color_pose, cloud_colors) as engine:
+            report = evaluate_batch(
+                metadata, engine, depth_pose=depth_pose, color_pose=color_pose, cloud_colors=cloud_colors, **options
+            )
     else:
         report = evaluate(
             metadata,
             Registrar(model=model, num_threads=threads),
             depth_pose=depth_pose,
             color_pose=color_pose,
+            cloud_colors=cloud_colors,
             **options,
         )
     if chosen.name != "near":

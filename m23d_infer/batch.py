@@ -82,6 +82,7 @@ REGISTER_KEYS = (
     "depth_fitness",
     "depth_rmse_m",
     "depth_stability",
+    "depth_color_shift_m",
     "color_inliers",
     "color_matches",
     "pose_agreement_m",
@@ -385,6 +386,7 @@ def error_record(item_id: str, exc: BaseException) -> dict:
         "depth_fitness": None,
         "depth_rmse_m": None,
         "depth_stability": None,
+        "depth_color_shift_m": None,
         "color_inliers": None,
         "color_matches": None,
         "pose_agreement_m": None,
@@ -405,6 +407,7 @@ class RegistrarSpec:
     providers: tuple[str, ...] | None = None
     depth_pose: bool = False  # register(..., depth_pose=True): the RGB-D pose of every pair (each needs its depth)
     color_pose: bool = False  # register(..., cloud_colors=C, color_pose=True): each pair's cloud must carry colours
+    cloud_colors: bool = False  # pass each eval pair's cloud colours without color_pose too (depth_pose's coloured ICP)
 
     def build(self):
         from m23d_infer.registrar import DEFAULT_MAX_POINTS, Registrar
@@ -446,13 +449,14 @@ def load_item(item: BatchItem):
     return img, pts, K, dep
 
 
-def _cloud_colors(path):
-    """The colours of a manifest pair's cloud file (``--color-pose``); ConfigError when it has none."""
+def _cloud_colors(path, required: bool = True):
+    """The colours of a manifest pair's cloud file (``--color-pose``); ConfigError when it has none and they are
+    ``required`` (else None: ``--depth-pose`` uses them when the file has them)."""
     from m23d_infer.errors import ConfigError
     from m23d_infer.io.readers import read_cloud_colors
 
     colors = read_cloud_colors(path)
-    if colors is None:
+    if colors is None and required:
         raise ConfigError(f"{path} has no colours, and --color-pose needs them (a PLY with red, green, blue)")
     return colors
 
@@ -482,8 +486,10 @@ class PairWorker:
                 warnings.simplefilter("always", UserWarning)
                 img, pts, K, dep = load_item(item)
                 options = self.spec.register_options()
-                if self.spec.color_pose:
-                    options["cloud_colors"] = _cloud_colors(item.cloud)
+                if self.spec.color_pose or self.spec.depth_pose:
+                    colors = _cloud_colors(item.cloud, required=self.spec.color_pose)
+                    if colors is not None:
+                        options["cloud_colors"] = colors
                 result = self.registrar.register(img, pts, K, depth=dep, T_init=item.init_pose, **options)
             return {"id": item.id, **result.to_dict(), "error": None, "warnings": [str(w.message) for w in caught]}
         except Exception as exc:  # any failure of one pair is that pair's record, never the end of the run
@@ -503,7 +509,7 @@ class PairWorker:
         try:
             pair = load_pair(entry, root, self._k_cache)
             case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
-            colors = {"cloud_colors": pair.cloud_colors} if self.spec.color_pose else {}
+            colors = {"cloud_colors": pair.cloud_colors} if self.spec.color_pose or self.spec.cloud_colors else {}
             t = time.perf_counter()
             reg = self.registrar.register(
                 pair.image,
@@ -746,11 +752,12 @@ def evaluate_batch(
     protocol=None,
     depth_pose: bool = False,
     color_pose: bool = False,
+    cloud_colors: bool = False,
 ):
     """:func:`m23d_infer.evaluate.evaluate` with the registrations made by ``engine``'s workers.
 
     The arguments are those of ``evaluate`` (the registrar is the one ``engine`` builds in each worker; with
-    ``depth_pose`` or ``color_pose`` its spec must say so too, as ``m23d eval --depth-pose|--color-pose`` builds it).
+    ``depth_pose``, ``color_pose`` or ``cloud_colors`` its spec must say so too, as ``m23d eval`` builds it).
     The workers register; this process reads each pair again and computes its metrics with
     ``evaluate``'s own code, in split order, so the report equals the sequential one (per-pair
     ``seconds`` are the workers' registration times; a pair whose worker died twice is a failed pair
@@ -780,6 +787,7 @@ def evaluate_batch(
         protocol=protocol,
         depth_pose=depth_pose,
         color_pose=color_pose,
+        cloud_colors=cloud_colors,
     )
     for pair, seconds in zip(report.pairs, replay.seconds):
         pair.seconds = seconds

@@ -168,6 +168,13 @@ class MatchingConfig:
     depth_icp_distance_m: float = 0.05
     depth_min_fitness: float = 0.65  # the rule chosen on val (bench/results/depth_pose_calibration.json)
     depth_min_stability: float = 0.004
+    # With the cloud's colours (register(..., cloud_colors=C)) the RGB-D pose ends with a coloured ICP
+    # (m23d_infer.postprocess.color_icp): depth and cloud voxelised at depth_color_voxel_m, correspondences within
+    # depth_color_distance_m, the point-to-plane residual weighted depth_color_geometric_weight and the intensity
+    # residual 1 - that. It moves the pose only: the verdict stays the geometric ICP's. 0 voxel: off.
+    depth_color_voxel_m: float = 0.02
+    depth_color_distance_m: float = 0.04
+    depth_color_geometric_weight: float = 0.968
     # Colour pose (Registrar.register(..., cloud_colors=C, color_pose=True), m23d_infer.postprocess.color_pose):
     # the coloured cloud rendered from start views (the camera turned about its x and y axes every
     # color_search_step_deg within color_search_limit_deg; color_search_points of the cloud,
@@ -187,7 +194,9 @@ class MatchingConfig:
     color_reprojection_px: float = 3.0
     color_min_inliers: int = 15  # the rule chosen on val (bench/results/color_pose_calibration.json)
     # depth_pose and color_pose together: the RGB-D pose is accepted when the colour pose lies within this RMSE (m)
-    rgbd_color_agreement_m: float = 0.2  # chosen on val (bench/results/rgbd_color_calibration.json)
+    # chosen on val with the coloured ICP on (bench/results/rgbd_color_calibration.json; geometry alone: 0.2,
+    # bench/results/rgbd_color_calibration_geometric.json)
+    rgbd_color_agreement_m: float = 0.13
 
     def __post_init__(self) -> None:
         _check_matching(self)
@@ -227,6 +236,9 @@ _MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "depth_icp_distance_m": (0.0, float("inf"), False, False),
     "depth_min_fitness": (0.0, 1.0, True, True),
     "depth_min_stability": (0.0, 1.0, True, True),
+    "depth_color_voxel_m": (0.0, float("inf"), True, False),  # 0 = off
+    "depth_color_distance_m": (0.0, float("inf"), False, False),
+    "depth_color_geometric_weight": (0.0, 1.0, True, True),
     "color_search_limit_deg": (0.0, 180.0, True, True),
     "color_search_step_deg": (0.0, 180.0, False, True),
     "color_search_points": (0, float("inf"), True, False),

@@ -109,6 +109,7 @@ class EvalReport:
     protocol: dict[str, Any] = field(default_factory=lambda: {"name": "near"})  # EvalProtocol.to_dict()
     depth_pose: bool = False  # the registrar's RGB-D pose (register(..., depth_pose=True))
     color_pose: bool = False  # the registrar's colour pose (register(..., cloud_colors=C, color_pose=True))
+    cloud_colors: bool = False  # the clouds' colours were passed (color_pose, or depth_pose's coloured ICP)
 
     def table(self) -> str:
         """The per-scene table in the layout of the paper's Tables I-II: one column per
@@ -126,6 +127,7 @@ class EvalReport:
             "use_depth": self.use_depth,
             "depth_pose": self.depth_pose,
             "color_pose": self.color_pose,
+            "cloud_colors": self.cloud_colors,
             "protocol": self.protocol,
             "model": self.model,
             "metric_config": self.metric_config.to_dict(),
@@ -226,6 +228,7 @@ def evaluate(
     protocol: EvalProtocol | None = None,
     depth_pose: bool = False,
     color_pose: bool = False,
+    cloud_colors: bool = False,
 ) -> EvalReport:
     """Register every pair of a split and compute IR / FMR / RR / RRE / RTE.
 
@@ -246,28 +249,34 @@ def evaluate(
         depth_pose: the registrar's RGB-D pose, ``register(..., depth=..., depth_pose=True)`` (implies ``use_depth``).
         color_pose: the registrar's colour pose, ``register(..., cloud_colors=..., color_pose=True)``, with the
             colours ``m23d data colors`` wrote beside the split's clouds.
+        cloud_colors: pass those colours without ``color_pose`` too (with ``depth_pose``: its coloured ICP);
+            ``color_pose`` implies it.
 
     Raises:
         DataError: the metadata is invalid, or refers to a missing file (the first one is named;
-            all files are checked before the first registration), or with ``color_pose`` a cloud has no colours.
+            all files are checked before the first registration), or with colours asked for a cloud has none.
         InputFileError: ``out_json`` cannot be written (checked before the first registration too).
     """
     t0 = time.perf_counter()
     protocol = protocol or EvalProtocol()
     use_depth = use_depth or depth_pose
+    cloud_colors = cloud_colors or color_pose
     extra = {"depth_pose": True} if depth_pose else {}
+    if color_pose:
+        extra["color_pose"] = True
     entries, root = checked_entries(metadata_path, root, every, limit, out_json)
     k_cache: dict[str, np.ndarray] = {}
     results: list[PairResult] = []
     with progress_bar(total=len(entries), desc="eval", unit="pair", enabled=progress) as bar:
         for i, e in enumerate(entries):
             pair = load_pair(e, root, k_cache)
-            if color_pose:
+            colors = {}
+            if cloud_colors:
                 if pair.cloud_colors is None:
                     raise DataError(
                         f"{pair.cloud_file} has no colours beside it: run `m23d data colors ROOT --split SPLIT`"
                     )
-                extra = {"color_pose": True, "cloud_colors": pair.cloud_colors}
+                colors = {"cloud_colors": pair.cloud_colors}
             case = protocol.apply(pair.cloud, pair.T_cam_from_cloud, protocol_key(pair))
             t = time.perf_counter()
             reason = ""
@@ -279,6 +288,7 @@ def evaluate(
                     depth=pair.depth if use_depth else None,
                     **case.register_kwargs(),
                     **extra,
+                    **colors,
                 )
             except M23DError as exc:  # a pair the registrar refuses is a failed pair, not the end of the run
                 reg, reason = None, f"{type(exc).__name__}: {exc}"
@@ -333,6 +343,7 @@ def evaluate(
         protocol=protocol.to_dict(),
         depth_pose=depth_pose,
         color_pose=color_pose,
+        cloud_colors=cloud_colors,
     )
     if out_json is not None:
         report.write_json(out_json, pairs=out_pairs)

@@ -16,8 +16,9 @@ from m23d_infer.feature_graph import FeatureGraph
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
 from m23d_infer.hypotheses import IMAGE_UP, parse_up, pose_hypotheses
 from m23d_infer.memory import keep_freed_memory
+from m23d_infer.postprocess.color_icp import refine_with_colors
 from m23d_infer.postprocess.color_pose import ColorPose, color_pose
-from m23d_infer.postprocess.depth_pose import depth_points, depth_pose
+from m23d_infer.postprocess.depth_pose import depth_pixels, depth_points, depth_pose
 from m23d_infer.postprocess.matching import coarse_match, fine_match
 from m23d_infer.postprocess.pnp import PnPResult, reprojection_errors, required_correspondences, solve_pnp
 from m23d_infer.postprocess.refine import refine_pose
@@ -84,6 +85,13 @@ class _Timer:
             yield
         finally:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - start
+
+
+def _frame_of(points: np.ndarray, prior: np.ndarray | None, centre: np.ndarray | None) -> np.ndarray:
+    """Cloud-frame points moved into the frame the stage-0 points are in: the prior camera's (with a prior), less the
+    re-centring offset (when the cloud was re-centred)."""
+    out = points if prior is None else to_frame(prior, points)
+    return out if centre is None else out - centre
 
 
 class Registrar:
@@ -199,7 +207,9 @@ class Registrar:
                 within ``pnp_reprojection_px`` of the pose, ``pose_source`` which start won. It needs no frame
                 search (not combined with ``search``) and takes a prior as usual.
             cloud_colors: (N, 3) RGB or (N, 4) RGBA colours of the cloud's rows, uint8 (or floats in [0, 1]);
-                alpha 0 marks a point without a colour. Used by ``color_pose`` only.
+                alpha 0 marks a point without a colour. Used by ``color_pose``, and with ``depth_pose`` the RGB-D
+                pose ends with a coloured ICP on the image's colours (:mod:`m23d_infer.postprocess.color_icp`;
+                ``depth_color_shift_m`` says how far it moved the pose; the verdict stays the geometric ICP's).
             color_pose: a photo against a coloured cloud (needs ``cloud_colors``): the cloud is rendered from
                 start views and the image matched to each rendering with XFeat keypoints
                 (:mod:`m23d_infer.postprocess.color_pose`; the image model's pose is one more start). The
@@ -240,7 +250,8 @@ class Registrar:
         if up is not None or camera_up is not None or time_budget_s is not None:
             raise ConfigError("up, camera_up and time_budget_s only apply with search=True")
         cfg = self.config
-        colored = self._colored_cloud(cloud, cloud_colors) if color_pose else None
+        use_colors = color_pose or (depth_pose and cloud_colors is not None)
+        colored = self._colored_cloud(cloud, cloud_colors) if use_colors else None
         prior = None if T_init is None else check_prior(T_init)
         prior_fields: dict = {}  # the Registration's prior_* fields (none without a prior)
         timer = _Timer()
@@ -284,8 +295,17 @@ class Registrar:
         depth_fields: dict = {}
         if depth_pose:
             with timer("depth"):
+                frame = _frame_of(colored[0], prior, centre) if colored is not None else None
                 pnp, depth_fields = self._depth_pose(
-                    pnp, depth, K, dist, points0, fine.pixels, matched_points, prepared.K
+                    pnp,
+                    depth,
+                    K,
+                    dist,
+                    points0,
+                    fine.pixels,
+                    matched_points,
+                    prepared.K,
+                    None if colored is None else (image, frame, colored[1]),
                 )
 
         sx, sy = prepared.scale
@@ -357,15 +377,16 @@ class Registrar:
 
     # ---- helpers ----
     def _colored_cloud(self, cloud, colors) -> tuple[np.ndarray, np.ndarray]:
-        """The colour pose's cloud: (M, 3) float64 points with their (M, 3) uint8 colours: the rows with finite
-        coordinates (as ``validate_cloud`` keeps them) and a colour (alpha > 0)."""
+        """The coloured cloud (colour pose, coloured ICP): (M, 3) float64 points with their (M, 3) uint8 colours, the
+        rows with finite coordinates (as ``validate_cloud`` keeps them) and a colour (alpha > 0)."""
         pts = np.asarray(cloud)
         cols, known = validate_colors(colors, len(pts) if pts.ndim == 2 else -1)
         validate_cloud(cloud, dtype=np.float64)  # the cloud's own checks and messages first
         keep = known & np.isfinite(pts[:, :3].astype(np.float64)).all(axis=1)
         if keep.sum() < MIN_COLORED_POINTS:
             raise InputShapeError(
-                f"only {int(keep.sum())} points have a colour (at least {MIN_COLORED_POINTS} are needed for color_pose)"
+                f"only {int(keep.sum())} points have a colour (at least {MIN_COLORED_POINTS} are needed to use the "
+                "colours): colour more of the cloud, or drop cloud_colors"
             )
         return np.ascontiguousarray(pts[keep, :3], dtype=np.float64), cols[keep]
 
@@ -599,13 +620,15 @@ class Registrar:
         err, z = reprojection_errors(pixels, matched_points, K, dist, ref.R, ref.t)
         return replace(pnp, R=ref.R, t=ref.t, inliers=(err < m.pnp_reprojection_px) & (z > 0))
 
-    def _depth_pose(self, pnp, depth, K, dist, points0, pixels, matched_points, K_model) -> tuple[PnPResult, dict]:
+    def _depth_pose(
+        self, pnp, depth, K, dist, points0, pixels, matched_points, K_model, colored=None
+    ) -> tuple[PnPResult, dict]:
         """The RGB-D pose (``register(depth_pose=True)``) in the frame of ``points0``, as a PnPResult (inliers: the
-        image matches within ``pnp_reprojection_px`` of it) and the Registration's depth fields."""
+        image matches within ``pnp_reprojection_px`` of it) and the Registration's depth fields. ``colored``:
+        (image, the coloured cloud points in the frame of ``points0``, their RGB) for the coloured ICP, or None."""
         m, p = self.config.matching, self.config.patches
-        cam = depth_points(
-            np.nan_to_num(np.asarray(depth, np.float64), nan=0.0), np.asarray(K, np.float64), p.max_depth, dist
-        )
+        depth = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0)
+        cam = depth_points(depth, np.asarray(K, np.float64), p.max_depth, dist)
         T_image = pnp.T_cam_from_cloud if pnp.success else None
         dp = depth_pose(cam, points0, m, T_image, self.seed)
         fields = {
@@ -616,7 +639,23 @@ class Registrar:
         }
         if not dp.found:
             return replace(pnp, success=False, reason=dp.reason), fields
-        R, t = dp.T_cam_from_cloud[:3, :3], dp.T_cam_from_cloud[:3, 3]
+        T_cam = dp.T_cam_from_cloud
+        if colored is not None and m.depth_color_voxel_m > 0:
+            image, points, colors = colored
+            v, u = depth_pixels(depth, p.max_depth)
+            ref = refine_with_colors(
+                T_cam,
+                cam,
+                rgb_image(image)[v, u],
+                points,
+                colors,
+                m.depth_color_voxel_m,
+                m.depth_color_distance_m,
+                m.depth_color_geometric_weight,
+            )
+            T_cam = ref.T_cam_from_cloud
+            fields["depth_color_shift_m"] = ref.shift_m
+        R, t = T_cam[:3, :3], T_cam[:3, 3]
         err, z = reprojection_errors(pixels, matched_points, K_model, dist, R, t)
         inliers = (err < m.pnp_reprojection_px) & (z > 0)
         return replace(pnp, success=True, reason="", R=R, t=t, inliers=inliers), fields

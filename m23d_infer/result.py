@@ -50,6 +50,8 @@ class Registration:
             ``depth_icp_distance_m`` of the cloud under the pose and their RMS distance (m); None otherwise.
         depth_stability: with ``depth_pose``, how well the matched surface pins the pose, in [0, 1] (0: it can
             slide along it, as along one wall); None otherwise.
+        depth_color_shift_m: with ``depth_pose`` and ``cloud_colors``, how far the coloured ICP moved the RGB-D
+            pose (RMS distance, m, of the depth points placed by the geometric and by the final pose); None otherwise.
         color_inliers, color_matches: with ``color_pose``, the PnP inliers of the colour pose and the
             image-to-rendering matches behind them (at ``MatchingConfig.color_width_px``); None otherwise.
         pose_agreement_m: with ``depth_pose`` and ``color_pose``, the RMSE (m) between the two poses over the
@@ -79,6 +81,7 @@ class Registration:
     depth_fitness: float | None = None
     depth_rmse_m: float | None = None
     depth_stability: float | None = None
+    depth_color_shift_m: float | None = None
     color_inliers: int | None = None
     color_matches: int | None = None
     pose_agreement_m: float | None = None
@@ -121,6 +124,7 @@ class Registration:
             "depth_fitness": _float_or_none(self.depth_fitness),
             "depth_rmse_m": _float_or_none(self.depth_rmse_m),
             "depth_stability": _float_or_none(self.depth_stability),
+            "depth_color_shift_m": _float_or_none(self.depth_color_shift_m),
             "color_inliers": self.color_inliers,
             "color_matches": self.color_matches,
             "pose_agreement_m": _float_or_none(self.pose_agreement_m),

@@ -4,9 +4,9 @@ a room and a camera never trained on) with the right pose.
 The pair is built here from ``../shared/realdata`` exactly as ``m23d data real`` builds the real val split (its
 first 50 converted frames: two fragments of 25 frames with five images each), and the one with the largest
 overlap is registered through the public API, from the image alone and, as an RGB-D camera would, with its depth
-(``depth_pose``). The colour pose (``color_pose``) registers the photo alone against a fragment of *other* frames
-coloured by ``m23d data colors`` (no image of the split colours any fragment). Skips without ``../shared`` (a user's
-checkout has none).
+(``depth_pose``), also with the cloud's colours (its coloured ICP). The colour pose (``color_pose``) registers the
+photo alone against a fragment of *other* frames coloured by ``m23d data colors`` (no image of the split colours
+any fragment). Skips without ``../shared`` (a user's checkout has none).
 """
 
 from __future__ import annotations
@@ -33,6 +33,17 @@ def test_bundled_model_registers_a_real_val_frame(real_val_pair):
 
 def test_rgbd_pose_registers_a_real_val_frame(real_val_pair):
     _register_right(real_val_pair, {"depth_pose": True})
+
+
+def test_rgbd_pose_with_the_cloud_colours_registers_a_real_val_frame(real_val_root, real_val_pair):
+    from m23d.data.fragment_colors import build_fragment_colors
+    from m23d_infer.dataset import load_pair
+
+    build_fragment_colors(real_val_root, ["val"], progress=False)
+    entry, _ = real_val_pair
+    pair = load_pair(entry, real_val_root)  # now with the colours of its fragment's other frames
+    reg = _register_right((entry, pair), {"depth_pose": True, "cloud_colors": pair.cloud_colors})
+    assert reg.depth_color_shift_m is not None  # the coloured ICP ran
 
 
 @pytest.mark.xfail(
@@ -71,7 +82,7 @@ def real_val_pair(real_val_root):
     return entry, load_pair(entry, metadata_root(pkl))
 
 
-def _register_right(entry_pair, options: dict) -> None:
+def _register_right(entry_pair, options: dict):
     from m23d_infer import Registrar
     from m23d_infer.metrics import MetricConfig, rmse
 
@@ -81,3 +92,4 @@ def _register_right(entry_pair, options: dict) -> None:
     assert reg.success, reg.reason
     error = rmse(pair.cloud, reg.T_cam_from_cloud, pair.T_cam_from_cloud)
     assert error < MetricConfig.rmse_threshold, f"RMSE {error:.3f} m on {entry['image_file']}"
+    return reg

@@ -176,3 +176,35 @@ def test_evaluate_end_to_end_with_a_real_registrar(tmp_path, tiny_registrar):
     assert len(report.pairs) == info["pairs"]["test"]
     assert 0.0 <= report.mean.ir <= 1.0 and 0.0 <= report.mean.rr <= 1.0
     assert "Registration Recall" in report.table() and json.loads((tmp_path / "r.json").read_text())["pairs"]
+
+
+def test_the_pose_options_and_the_colours_reach_the_registrar(split, tmp_path):
+    from m23d_infer.dataset import colors_path
+
+    class Recorder(StubRegistrar):
+        def register(self, image, cloud, K, depth=None, **options):
+            self.options.append(options)
+            return super().register(image, cloud, K, depth)
+
+    entries, root = read_metadata(split), metadata_root(split)
+    with pytest.raises(DataError, match="no colours"):
+        evaluate(split, Recorder(split), progress=False, depth_pose=True, cloud_colors=True, limit=1)
+    for e in entries:  # colour every cloud of the split
+        n = len(load_pair(e, root).cloud)
+        np.save(colors_path(root / e["cloud_file"]), np.full((n, 4), 200, np.uint8))
+    try:
+        for flags, keys in [
+            ({"depth_pose": True}, {"depth_pose"}),
+            ({"depth_pose": True, "cloud_colors": True}, {"depth_pose", "cloud_colors"}),
+            ({"depth_pose": True, "color_pose": True}, {"depth_pose", "color_pose", "cloud_colors"}),
+            ({"color_pose": True}, {"color_pose", "cloud_colors"}),
+        ]:
+            reg = Recorder(split)
+            reg.options = []
+            report = evaluate(split, reg, progress=False, **flags)
+            assert all(set(o) == keys for o in reg.options), flags
+            assert report.summary_dict()["cloud_colors"] == ("cloud_colors" in keys)
+            assert all(d is not None for d in reg.depths) == ("depth_pose" in keys)
+    finally:
+        for e in entries:
+            colors_path(root / e["cloud_file"]).unlink(missing_ok=True)

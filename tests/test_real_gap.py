@@ -127,3 +127,42 @@ def test_own_depth_case_gives_the_surface_back_under_its_ground_truth(pair, fram
         assert not np.allclose(T_gt, np.eye(4))
     with pytest.raises(ValueError, match="frame must be one of"):
         own_depth_case(surface, pair, "world", np.random.default_rng(0))
+
+
+def test_color_icp_reruns_the_coloured_icp_from_the_record_poses(tmp_path, capsys):
+
+    import cv2
+
+    from m23d.bench.real_gap import color_icp
+    from m23d_infer.dataset import colors_path
+
+    split = write_box_room_split(tmp_path / "s", num_train=1, num_val=1, num_points=20000, seed=3)
+    entries, root = checked_entries(split / "val.pkl", None, 1, None, None)
+    with pytest.raises(SystemExit, match="no colours"):
+        color_icp(
+            str(split / "val.pkl"),
+            1,
+            None,
+            str(_record(tmp_path, load_pair(entries[0], root, {}))),
+            ["0.02,0.04,0.968"],
+        )
+    painted = _painted(load_pair(entries[0], root, {}))  # its photo: the coloured cloud rendered under the truth
+    np.save(colors_path(root / entries[0]["cloud_file"]), painted.cloud_colors)
+    cv2.imwrite(str(root / entries[0]["image_file"]), cv2.cvtColor(painted.image, cv2.COLOR_RGB2BGR))
+    rec = _record(tmp_path, painted)
+    assert color_icp(str(split / "val.pkl"), 1, None, str(rec), ["0.02,0.04,0.968", "0.02,0.04,1"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("accepted") == 2 and "1 -> 1" in out  # right before, right after, under both settings
+    with pytest.raises(SystemExit, match="VOXEL,DISTANCE"):
+        color_icp(str(split / "val.pkl"), 1, None, str(rec), ["0.02,0.04"])
+
+
+def _record(tmp_path, pair, dx: float = 0.02):
+    """An `m23d eval --out` record of one accepted pose, ``dx`` m off the ground truth."""
+    import json
+
+    path = tmp_path / "rec.json"
+    rec = {"image_file": pair.image_file, "cloud_file": pair.cloud_file, "rmse": dx, "registrar_success": True}
+    rec["T_est"] = _shifted(pair.T_cam_from_cloud, dx).tolist()
+    path.write_text(json.dumps({"pairs": [rec]}))
+    return path

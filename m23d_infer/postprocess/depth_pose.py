@@ -30,7 +30,7 @@ from m23d_infer.config import MatchingConfig
 from m23d_infer.metrics import backproject_pixels
 from m23d_infer.preprocess.pyramid import voxel_downsample
 
-__all__ = ["DepthPose", "depth_points", "depth_pose"]
+__all__ = ["DepthPose", "depth_pixels", "depth_points", "depth_pose"]
 
 #: Normals from the neighbours within this many voxels (at most NORMAL_NEIGHBOURS of them) ...
 NORMAL_RADIUS_VOXELS = 2.5
@@ -78,11 +78,18 @@ class DepthPose:
     stability: float = 0.0
 
 
+def depth_pixels(depth: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows v, columns u) of the pixels of ``depth`` (H, W, m) with 0 < z <= max_depth, in the order of
+    :func:`depth_points`' rows."""
+    depth = np.asarray(depth)
+    return np.nonzero((depth > 0) & (depth <= max_depth))
+
+
 def depth_points(depth: np.ndarray, K: np.ndarray, max_depth: float, dist: np.ndarray | None = None) -> np.ndarray:
     """(M, 3) float64 camera-frame points (m) of every pixel of ``depth`` (H, W, m) with 0 < z <= max_depth,
     back-projected through ``K`` (3, 3; the frame of ``depth``) and, if given, OpenCV distortion ``dist``."""
     depth = np.asarray(depth, np.float64)
-    v, u = np.nonzero((depth > 0) & (depth <= max_depth))
+    v, u = depth_pixels(depth, max_depth)
     z = depth[v, u]
     uv = np.stack([u, v], axis=1).astype(np.float64)
     if dist is None:
@@ -196,6 +203,17 @@ def _ransac(src: np.ndarray, dst: np.ndarray, iterations: int, distance: float, 
     return T
 
 
+def pose_step(J: np.ndarray, r: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, float]:
+    """One Gauss-Newton step of a (4, 4) pose from residuals ``r`` (n,) and their Jacobian ``J`` (n, 6) with respect
+    to a rotation vector and a translation applied on the left: the least-squares xi of ``J xi = -r``, then
+    ``T <- exp(xi) T`` -> (the new T, |xi|)."""
+    xi = np.linalg.lstsq(J.T @ J, -J.T @ r, rcond=None)[0]
+    dR, _ = cv2.Rodrigues(xi[:3].reshape(3, 1))
+    step = np.eye(4)
+    step[:3, :3], step[:3, 3] = dR, xi[3:]
+    return step @ T, float(np.linalg.norm(xi))
+
+
 def _icp(src: np.ndarray, tree, dst: np.ndarray, dst_normals: np.ndarray, T: np.ndarray, distance: float):
     """Point-to-plane ICP of ``src`` onto ``dst`` from ``T`` (dst_from_src): (T, fitness, RMS distance of the
     points within ``distance``, stability of the matched surface)."""
@@ -209,12 +227,8 @@ def _icp(src: np.ndarray, tree, dst: np.ndarray, dst_normals: np.ndarray, T: np.
         x, q, nrm = x[close], dst[j[close]], dst_normals[j[close]]
         r = np.einsum("ni,ni->n", x - q, nrm)
         J = np.concatenate([np.cross(x, nrm), nrm], axis=1)  # d r / d (omega, delta t)
-        xi = np.linalg.lstsq(J.T @ J, -J.T @ r, rcond=None)[0]
-        dR, _ = cv2.Rodrigues(xi[:3].reshape(3, 1))
-        step = np.eye(4)
-        step[:3, :3], step[:3, 3] = dR, xi[3:]
-        T = step @ T
-        if np.linalg.norm(xi) < ICP_CONVERGED:
+        T, moved = pose_step(J, r, T)
+        if moved < ICP_CONVERGED:
             break
     x = src @ T[:3, :3].T + T[:3, 3]
     d, j = tree.query(x, k=1, distance_upper_bound=distance, workers=-1)

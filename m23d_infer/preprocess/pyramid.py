@@ -40,6 +40,7 @@ DEFAULT_BACKEND = "open3d"
 __all__ = [
     "PointPyramid",
     "voxel_downsample",
+    "voxel_means",
     "build_point_pyramid",
     "radius_neighbors",
     "neighbor_counts",
@@ -61,13 +62,31 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
         (M, 3) float32: the mean of the points in each occupied voxel, ordered by
         voxel key (x-major, then y, then z). M = 0 for an empty input.
     """
+    return voxel_means(points, None, voxel)[0].astype(np.float32)
+
+
+def voxel_means(points: np.ndarray, values: np.ndarray | None, voxel: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`voxel_downsample` that also averages per-point values (colours, intensities) over each voxel.
+
+    Args:
+        points: (N, 3) points (m).
+        values: (N,) or (N, C) per-point values, or None.
+        voxel: voxel edge (m), > 0.
+
+    Returns:
+        (M, 3) float64 voxel centroids in :func:`voxel_downsample`'s order, and the (M,) / (M, C) float64 means of
+        ``values`` over the same voxels (None without values).
+    """
     if not voxel > 0:
         raise ConfigError(f"voxel size must be > 0, got {voxel}")
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputShapeError(f"points must be (N, 3), got shape {pts.shape}")
+    vals = None if values is None else np.asarray(values, np.float64)
+    if vals is not None and len(vals) != len(pts):
+        raise InputShapeError(f"values must have one row per point ({len(pts)}), got {len(vals)}")
     if len(pts) == 0:
-        return np.zeros((0, 3), np.float32)
+        return np.zeros((0, 3)), None if vals is None else np.zeros((0, *vals.shape[1:]))
     cells = np.floor(pts / voxel).astype(np.int64)
     cells -= cells.min(axis=0)
     dims = cells.max(axis=0) + 1
@@ -78,11 +97,16 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
         _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     m = len(counts)
-    out = np.empty((m, 3), np.float64)
-    for axis in range(3):  # 3 vectorised bincounts, not a loop over points
-        out[:, axis] = np.bincount(inverse, weights=pts[:, axis], minlength=m)
-    out /= counts[:, None]
-    return out.astype(np.float32)
+
+    def means(columns: np.ndarray) -> np.ndarray:  # vectorised bincounts, not a loop over points
+        out = np.empty((m, columns.shape[1]), np.float64)
+        for c in range(columns.shape[1]):
+            out[:, c] = np.bincount(inverse, weights=columns[:, c], minlength=m)
+        return out / counts[:, None]
+
+    if vals is None:
+        return means(pts), None
+    return means(pts), means(vals.reshape(len(vals), -1)).reshape(m, *vals.shape[1:])
 
 
 # --------------------------------------------------------------------------- neighbour search

@@ -107,7 +107,9 @@ def test_real_mode_compares_the_malloc_thresholds(tmp_path):
 
     if not DEFAULT_MODEL_PATH.is_file() or not (SAMPLE / "image.png").is_file():
         pytest.skip("no bundled model or sample")
-    real = run_real(_real_args(tmp_path, malloc=["off", "on"], warmup=1))
+    # three warm-up calls: the second call still grows the heap (~16k faults either way on the sample), from the
+    # fourth on the thresholds hold it (2 faults against ~1,900 without them)
+    real = run_real(_real_args(tmp_path, malloc=["off", "on"], warmup=3))
     assert [c["malloc"] for c in real["cases"]] == [False, True]
     off, on = (c["runtime"] for c in real["cases"])
     assert (off["num_inliers"], off["rre_deg"], off["rte_m"]) == (on["num_inliers"], on["rre_deg"], on["rte_m"])

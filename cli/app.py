@@ -107,6 +107,12 @@ def register(
         help="With --depth: the RGB-D pose (the depth registered to the cloud, FPFH + ICP; with a coloured cloud "
         "it ends with a coloured ICP).",
     ),
+    color_icp: bool = typer.Option(
+        True,
+        "--color-icp/--no-color-icp",
+        help="With --depth-pose and a coloured cloud: end with the coloured ICP (default). Turn it off when the depth "
+        "is not registered to the image (7-Scenes).",
+    ),
     color_pose: bool = typer.Option(
         False,
         "--color-pose",
@@ -175,7 +181,7 @@ def register(
         raise fail("--depth-pose registers the image's depth to the cloud: add --depth DEPTH.png")
     if (depth_pose or color_pose) and search:
         raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
-    colors = read_cloud_colors(cloud) if color_pose or depth_pose else None  # --depth-pose: its coloured ICP
+    colors = read_cloud_colors(cloud) if color_pose or (depth_pose and color_icp) else None  # --depth-pose: its ICP
     if color_pose and colors is None:
         raise fail(f"--color-pose needs a coloured cloud, and {cloud} has no colours (a PLY with red/green/blue)")
     if search and init_pose is not None:
@@ -186,6 +192,8 @@ def register(
         registrar.config = registrar.config.with_matching(**prior_settings)
     if headings is not None:
         registrar.config = registrar.config.with_matching(search_headings=headings)
+    if not color_icp:  # with --color-pose the colours still reach the registrar: switch the stage off there
+        registrar.config = registrar.config.with_matching(depth_color_voxel_m=0.0)
     found = {"search": True, "up": up, "time_budget_s": time_budget} if search else {"T_init": T_init}
     if depth_pose:
         found["depth_pose"] = True

@@ -127,3 +127,36 @@ def test_cli_depth_pose_uses_a_coloured_ply_and_does_without_colours(tmp_path):
         assert d["success"]
         shifts.append(d["depth_color_shift_m"])
     assert shifts[0] is not None and shifts[1] is None  # the sample's own PLY has no colours
+    out = tmp_path / "off.json"
+    args = base[:2] + [str(tmp_path / "grey.ply")] + base[2:] + ["--depth-pose", "--no-color-icp", "--json", str(out)]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads(out.read_text())["depth_color_shift_m"] is None
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no bundled model")
+def test_the_coloured_icp_works_in_the_prior_and_the_recentred_frames():
+    """The coloured cloud is moved into the frame the RGB-D pose is found in (a prior's camera, a re-centred cloud);
+    a wrong frame would leave the colours 5 km or a prior's offset away and the stage could not run."""
+    from m23d_infer import Registrar
+
+    cloud, depth = read_cloud(SAMPLE / "cloud.ply"), read_depth(SAMPLE / "depth.png")
+    image, K, T_gt = (
+        read_image(SAMPLE / "image.png"),
+        read_intrinsics(SAMPLE / "K.txt"),
+        read_pose(SAMPLE / "gt_pose.txt"),
+    )
+    rng = np.random.default_rng(0)
+    grey = np.repeat(rng.integers(60, 200, (len(cloud), 1)), 3, axis=1).astype(np.uint8)
+    reg = Registrar()
+    prior = T_gt.copy()
+    prior[:3, 3] += [0.1, 0.0, 0.05]
+    far = np.eye(4)
+    far[:3, 3] = [5000.0, -3000.0, 200.0]  # cloud' = cloud + offset, so T' = T_gt @ inv(far)
+    for points, T_true, extra in (
+        (cloud, T_gt, {"T_init": prior}),
+        (cloud + far[:3, 3], T_gt @ np.linalg.inv(far), {}),
+    ):
+        out = reg.register(image, points, K, depth=depth, depth_pose=True, cloud_colors=grey, **extra)
+        assert out.success and 0.0 < out.depth_color_shift_m < 0.05  # 0.0 exactly: no cloud point near the depth
+        assert rmse(points, out.T_cam_from_cloud, T_true) < 0.05

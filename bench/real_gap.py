@@ -199,7 +199,7 @@ def pose_fit(metadata: str, every: int, limit: int | None, record: str, out: str
     if len(rows[0]) > 4:
         head += ["photo gradient NCC, GT / estimate", "estimate fits the photo better %"]
     print(text_table(head, rows))
-    print(f"\n{metadata} every {every}th, poses from {record}; medians over the pairs")
+    print(f"\n{metadata} --every {every}, poses from {record}; medians over the pairs")
     if out:
         Path(out).write_text(json.dumps({"metadata": metadata, "every": every, "record": record, "pairs": rows_out}))
     return 0
@@ -267,7 +267,7 @@ def color_icp(metadata: str, every: int, limit: int | None, record: str, setting
             )
     head = ["voxel, distance, weight", "poses", "n", "right", "turned right", "turned wrong", "median RMSE (m)"]
     print(text_table(head, rows))
-    print(f"\n{metadata} every {every}th, poses from {record}")
+    print(f"\n{metadata} --every {every}, poses from {record}")
     return 0
 
 

@@ -206,7 +206,8 @@ def pose_fit(metadata: str, every: int, limit: int | None, record: str, out: str
 
 
 def _recorded_poses(metadata: str, every: int, limit: int | None, record: str):
-    """(pair, its record) for every pair of the split whose record holds a finite pose (same order as the record)."""
+    """(pair, its record, its (4, 4) T_est) for every pair of the split whose record holds a finite pose, in the
+    split's order, which must be the record's (the same --every and --limit)."""
     import json
 
     pairs_rec = json.loads(Path(record).read_text())["pairs"]

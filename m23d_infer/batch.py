@@ -363,36 +363,13 @@ class JsonlWriter:
 
 
 def error_record(item_id: str, exc: BaseException) -> dict:
-    """The line of a pair that could not be registered: ``error`` set, the register keys as placeholders."""
+    """The line of a pair that could not be registered: ``error`` set, the register keys as placeholders (None
+    where a failed registration has no value)."""
     message = f"{type(exc).__name__}: {exc}"
-    return {
-        "id": item_id,
-        "success": False,
-        "reason": message,
-        "pose_found": False,
-        "T_cam_from_cloud": None,
-        "num_correspondences": 0,
-        "num_inliers": 0,
-        "confidence": 0.0,
-        "inlier_coverage": 0.0,
-        "timings": {},
-        "prior_used": False,
-        "prior_points": None,
-        "moved_from_prior_deg": None,
-        "moved_from_prior_m": None,
-        "search_tried": None,
-        "search_best": None,
-        "pose_source": None,
-        "depth_fitness": None,
-        "depth_rmse_m": None,
-        "depth_stability": None,
-        "depth_color_shift_m": None,
-        "color_inliers": None,
-        "color_matches": None,
-        "pose_agreement_m": None,
-        "error": message,
-        "warnings": [],
-    }
+    record = {"id": item_id, **dict.fromkeys(REGISTER_KEYS)}
+    record.update(success=False, reason=message, pose_found=False, num_correspondences=0, num_inliers=0)
+    record.update(confidence=0.0, inlier_coverage=0.0, timings={}, prior_used=False, error=message, warnings=[])
+    return record
 
 
 # --------------------------------------------------------------------------- workers

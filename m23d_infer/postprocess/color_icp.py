@@ -81,20 +81,17 @@ def _local_planes(points: np.ndarray, values: np.ndarray, tree, index: np.ndarra
 
 @dataclass(frozen=True)
 class ColoredSurface:
-    """A coloured cloud voxelised for coloured ICP: voxel centroids (m), mean intensities in [0, 1], a k-d tree."""
+    """A coloured cloud voxelised for coloured ICP: voxel centroids (m) and mean intensities in [0, 1]."""
 
     points: np.ndarray  # (M, 3) float64
     intensity: np.ndarray  # (M,) float64
     voxel: float
-    tree: object  # scipy.spatial.cKDTree over points
 
     @classmethod
     def build(cls, points: np.ndarray, values: np.ndarray, voxel: float) -> "ColoredSurface":
         """``points`` (N, 3) m with ``values`` (N,) intensities, voxelised at ``voxel`` m (centroid, mean)."""
-        from scipy.spatial import cKDTree
-
         pts, vals = voxel_means(points, values, voxel)
-        return cls(pts, vals, float(voxel), cKDTree(pts))
+        return cls(pts, vals, float(voxel))
 
 
 def colored_icp(
@@ -116,7 +113,8 @@ def colored_icp(
     near = np.flatnonzero(np.isfinite(near_d))
     if len(near) < MIN_CORRESPONDENCES:
         return T
-    normals, gradients = _local_planes(dst.points, dst.intensity, dst.tree, near, NEIGHBOUR_RADIUS_VOXELS * dst.voxel)
+    radius = NEIGHBOUR_RADIUS_VOXELS * dst.voxel
+    normals, gradients = _local_planes(dst.points, dst.intensity, cKDTree(dst.points), near, radius)
     points, values, tree = dst.points[near], dst.intensity[near], cKDTree(dst.points[near])
     sw_g, sw_c = np.sqrt(geometric_weight), np.sqrt(1.0 - geometric_weight)
     for _ in range(ITERATIONS):

@@ -12,6 +12,8 @@ Two modes (``--mode``; ``both``, the default, runs the real input first):
   ``--compare-reference`` also times the reference postprocess (refinement ``refine._refine_pose_reference``, with
   OpenCV's pose fits; fine matching with one similarity product per pair) in the same process, interleaved call by
   call, and checks that it gives the same inliers and the same pose within ``REFERENCE_POSE_TOL``.
+  ``--same-cloud on`` keeps the cloud between calls (the Registrar's cloud cache: more images against one cloud);
+  the default ``off`` times every call with its cloud prepared afresh (``Registrar(cloud_cache=0)``).
 * ``sweep``: random-weight presets (``--configs``) at ``--sizes`` x ``--points``, with the eager/ORT ratio.
 
     python -m m23d.bench.runtime --mode real --threads 2 --runs 10 --compare-reference
@@ -214,13 +216,17 @@ def worker_real(
     arena: bool = True,
     depth_pose: bool = False,
     malloc: bool = True,
+    same_cloud: bool = False,
 ) -> dict:
     """Stage timings of Registrar.register on one real input (no torch in this process), its outcome and peak
-    RSS (``depth_pose``: the RGB-D pose, with the input's depth); with ``compare_reference`` the reference
-    postprocess too (refinement: ``refine._refine_pose_reference``; fine matching: one similarity product per pair,
-    ``matching._FINE_GEMM_MAX_MNK = 0``), call by call after the fast one."""
+    RSS (``depth_pose``: the RGB-D pose, with the input's depth; ``same_cloud``: the Registrar keeps the cloud
+    between calls, its cloud cache, else ``cloud_cache=0`` and every call prepares it); with
+    ``compare_reference`` the reference postprocess too (refinement: ``refine._refine_pose_reference``; fine
+    matching: one similarity product per pair, ``matching._FINE_GEMM_MAX_MNK = 0``), call by call after the fast
+    one."""
     from m23d_infer import Registrar, graph, memory
     from m23d_infer import registrar as registrar_module
+    from m23d_infer.cloud_cache import CLOUD_CACHE_SIZE
     from m23d_infer.metrics import rotation_error_deg, translation_error
     from m23d_infer.postprocess import matching, refine
 
@@ -234,7 +240,7 @@ def worker_real(
         if "depth" not in data or data["depth"].size == 0:
             raise SystemExit("--depth-pose needs the image's depth: a --frame with depth.png, or --depth")
         rgbd = {"depth": data["depth"], "depth_pose": True}
-    reg = Registrar(model, num_threads=threads)
+    reg = Registrar(model, num_threads=threads, cloud_cache=CLOUD_CACHE_SIZE if same_cloud else 0)
     fine_mnk = matching._FINE_GEMM_MAX_MNK
     variants = {"fast": (refine.refine_pose, fine_mnk)}
     if compare_reference:
@@ -272,6 +278,7 @@ def worker_real(
         "num_correspondences": int(r.num_correspondences),
         "num_inliers": int(r.num_inliers),
         "peak_rss_mib": _peak_rss_mib(),
+        "cloud_reused": bool(r.cloud_reused),
         "page_faults_per_call": int(np.median(faults["fast"])),  # minor faults: fresh pages touched in a call
     }
     if np.isfinite(T_gt).all() and r.pose_found:
@@ -549,16 +556,17 @@ def run_real(args) -> dict:
     desc["depth_pose"] = bool(args.depth_pose)
     cases = []
     grid = [
-        (t, s == "on", a == "on", m == "on")
+        (t, s == "on", a == "on", m == "on", c == "on")
         for t in args.threads
         for s in args.spin
         for a in args.arena
         for m in args.malloc
+        for c in args.same_cloud
     ]
-    for t, spin, arena, malloc in grid:
+    for t, spin, arena, malloc, same_cloud in grid:
         print(
             f"[bench] real {desc['name']} {desc['image_hw'][0]}x{desc['image_hw'][1]} {desc['cloud_points']} pts "
-            f"{t} thr spin {spin} arena {arena} malloc {malloc} ...",
+            f"{t} thr spin {spin} arena {arena} malloc {malloc} same cloud {same_cloud} ...",
             file=sys.stderr,
             flush=True,
         )
@@ -567,6 +575,7 @@ def run_real(args) -> dict:
             "spin": spin,
             "arena": arena,
             "malloc": malloc,
+            "same_cloud": same_cloud,
             "runtime": _run_worker(
                 "real",
                 t,
@@ -579,6 +588,7 @@ def run_real(args) -> dict:
                 arena=arena,
                 depth_pose=args.depth_pose,
                 malloc=malloc,
+                same_cloud=same_cloud,
             ),
         }
         cases.append(case)
@@ -588,7 +598,20 @@ def run_real(args) -> dict:
 def format_real_table(results: dict) -> str:
     real = results["real"]
     ms = lambda s: f"{1000 * s['median']:.0f}"  # noqa: E731
-    head = ["refine", "thr", "arena", "malloc", *STAGES, "outside%", "ok", "inliers", "RRE deg", "RTE m", "RSS MiB"]
+    head = [
+        "refine",
+        "thr",
+        "arena",
+        "malloc",
+        "same cloud",
+        *STAGES,
+        "outside%",
+        "ok",
+        "inliers",
+        "RRE deg",
+        "RTE m",
+        "RSS MiB",
+    ]
     rows = []
     for c in real["cases"]:
         rt = c["runtime"]
@@ -600,6 +623,7 @@ def format_real_table(results: dict) -> str:
                     str(c["threads"]),
                     "on" if c.get("arena", True) else "off",
                     "on" if c.get("malloc", True) else "off",
+                    "on" if c.get("same_cloud", False) else "off",
                     *[ms(st[s]) for s in STAGES],
                     f"{100 * outside:.0f}",
                     "yes" if rt["success"] else "no",
@@ -673,9 +697,12 @@ def main(argv=None) -> None:
         "--spin": "ONNX Runtime intra-op thread spinning (m23d_infer.graph.ALLOW_SPINNING)",
         "--arena": "real mode: ONNX Runtime's CPU memory arena (m23d_infer.graph.MEMORY_ARENA)",
         "--malloc": "real mode: the Registrar's glibc malloc thresholds (m23d_infer.memory.TUNE_MALLOC)",
+        "--same-cloud": "real mode: on = the Registrar keeps the cloud between calls (its cloud cache), off = every "
+        "call prepares it (cloud_cache=0)",
     }
     for flag, text in switches.items():
-        p.add_argument(flag, nargs="+", choices=["off", "on"], default=["on"], help=f"{text}; both to compare")
+        default = ["off"] if flag == "--same-cloud" else ["on"]
+        p.add_argument(flag, nargs="+", choices=["off", "on"], default=default, help=f"{text}; both to compare")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--model", default=None, help="benchmark this ONNX model instead of random-initialised presets")

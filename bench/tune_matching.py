@@ -44,7 +44,7 @@ def run(args) -> dict:
     from m23d_infer.evaluate import evaluate
 
     grid = parse_matching_settings(args.set)
-    reg = Registrar(args.model, num_threads=args.threads)
+    reg = Registrar(args.model, num_threads=args.threads, cloud_cache=0)  # the graph's whole outputs are kept
     reg.graph = _CachedGraph(reg.graph)
     base = reg.config
     names = list(grid)

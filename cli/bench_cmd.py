@@ -45,6 +45,12 @@ def bench(
     malloc: List[Spin] = typer.Option(
         [Spin.on], "--malloc", help="Real mode: the Registrar's glibc malloc thresholds (both: compare)."
     ),
+    same_cloud: List[Spin] = typer.Option(
+        [Spin.off],
+        "--same-cloud",
+        help="Real mode: on = the Registrar keeps the cloud between calls (its cloud cache: new frames, one map); "
+        "off = every call prepares it (both: compare).",
+    ),
     model: Optional[Path] = typer.Option(None, "--model", help="Benchmark this ONNX model instead."),
     no_eager: bool = typer.Option(False, "--no-eager", help="Skip the PyTorch eager comparison."),
     out: Path = typer.Option(Path("bench_results.json"), "--out", help="JSON results."),
@@ -75,6 +81,8 @@ def bench(
         *map(value, arena),
         "--malloc",
         *map(value, malloc),
+        "--same-cloud",
+        *map(value, same_cloud),
     ]
     paths = (
         ("--image", image),

@@ -86,6 +86,7 @@ REGISTER_KEYS = (
     "color_inliers",
     "color_matches",
     "pose_agreement_m",
+    "cloud_reused",
 )
 
 

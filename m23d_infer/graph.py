@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -13,6 +14,7 @@ import numpy as np
 from m23d_infer import graph_io
 from m23d_infer.config import FORMAT_VERSION, MatcherConfig
 from m23d_infer.errors import ConfigError, InputFileError, ModelFormatError
+from m23d_infer.graph_parts import LazyParts
 
 #: Where the bundled default model lives inside the package.
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "m23d_lite.onnx"
@@ -96,6 +98,12 @@ ALLOW_SPINNING = True
 MEMORY_ARENA = True
 
 
+#: Spinning for the graph's three parts (off). Run one after the other, each part's threads spun while the next
+#: part and the postprocess ran: on the real TUM frame with its cloud reused (2 threads, two runs each) the image
+#: part and head took 29-30 ms with spinning and 23-27 ms without, and the postprocess 153 against 112 ms.
+PARTS_ALLOW_SPINNING = False
+
+
 def session_options(
     num_threads: int | None = None, allow_spinning: bool | None = None, memory_arena: bool | None = None
 ):
@@ -141,10 +149,9 @@ class MatcherGraph:
         if not path.is_file():
             raise InputFileError(f"model file {path} does not exist")
         options = session_options(num_threads, allow_spinning, memory_arena)
+        chosen = available_providers(providers)
         try:
-            self.session = ort.InferenceSession(
-                str(path), sess_options=options, providers=available_providers(providers)
-            )
+            self.session = ort.InferenceSession(str(path), sess_options=options, providers=chosen)
         except Exception as exc:  # ORT raises its own untyped errors for corrupt files
             raise ModelFormatError(
                 f"{path} is not a loadable ONNX model ({type(exc).__name__}: {str(exc)[:200]})"
@@ -159,14 +166,44 @@ class MatcherGraph:
         if tuple(outs) != graph_io.OUTPUT_NAMES:
             raise ModelFormatError(f"{path}: graph outputs {outs} differ from {list(graph_io.OUTPUT_NAMES)}")
 
+        part_options = session_options(num_threads, PARTS_ALLOW_SPINNING, memory_arena)
+
+        def part_session(model: bytes):
+            return ort.InferenceSession(model, sess_options=part_options, providers=chosen)
+
+        #: the graph's cloud, image and head parts, cut when first asked for (:mod:`m23d_infer.graph_parts`)
+        self.parts = LazyParts(path, part_session)
+
     @property
     def providers(self) -> list[str]:
         return self.session.get_providers()
 
     def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Run the graph. ``inputs``: name -> array per graph_io; returns name -> array for OUTPUT_NAMES."""
-        try:
+        with self._ort_errors():
             outputs = self.session.run(list(graph_io.OUTPUT_NAMES), dict(inputs))
+        return dict(zip(graph_io.OUTPUT_NAMES, outputs))
+
+    def run_cloud(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+        """The cloud part alone on the graph's cloud inputs (``image`` is ignored): the cloud's feed for
+        :meth:`run_with_cloud`, or None when the graph cannot be cut (then run the whole graph)."""
+        parts = self.parts.get()
+        if parts is None:
+            return None
+        with self._ort_errors():
+            return parts.run_cloud(inputs)
+
+    def run_with_cloud(self, image: np.ndarray, cloud: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The graph's outputs from the image tensor and a cloud's feed from :meth:`run_cloud`: the same arrays,
+        to the bit, as :meth:`run` on the same inputs, for the image part and the head's time only."""
+        parts = self.parts.get()
+        with self._ort_errors():
+            return parts.run_head(cloud, parts.run_image(image))
+
+    @contextmanager
+    def _ort_errors(self):
+        try:
+            yield
         except MemoryError:
             raise
         except Exception as exc:  # ORT's untyped Fail/InvalidArgument/RuntimeException
@@ -175,7 +212,6 @@ class MatcherGraph:
                 f"{self.info.path}: ONNX Runtime could not run the graph on valid inputs "
                 f"({type(exc).__name__}: {(text[-1] if text else '')[:300]}); is it an m23d model of this version?"
             ) from None
-        return dict(zip(graph_io.OUTPUT_NAMES, outputs))
 
 
 def read_model_info(path: str | os.PathLike) -> ModelInfo:

@@ -11,6 +11,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from m23d_infer.cloud_cache import CLOUD_CACHE_SIZE, CloudCache, PreparedCloud, cloud_key
 from m23d_infer.errors import ConfigError, InputShapeError, ModelFormatError
 from m23d_infer.feature_graph import FeatureGraph
 from m23d_infer.graph import DEFAULT_MODEL_PATH, MatcherGraph
@@ -111,6 +112,11 @@ class Registrar:
             kept. Everything after voxelisation (neighbour pyramid, graph, matching, PnP) is
             bounded by it, so memory and time per call stay bounded for any input size; the
             input cloud itself is only validated and voxelised (about 100 bytes a point, transient).
+        cloud_cache: how many clouds to keep prepared (default ``CLOUD_CACHE_SIZE`` = 4; 0: none). A cloud
+            registered again without a prior (same points, by content) skips voxelisation, the neighbour pyramid
+            and the partition, and from its second reuse on the graph runs only its image part and head
+            (:mod:`m23d_infer.cloud_cache`, :mod:`m23d_infer.graph_parts`): the same pose, to the bit
+            (``Registration.cloud_reused`` says when it happened).
 
     One Registrar may be shared by several threads: ``register`` keeps no per-call state on the
     object and ONNX Runtime sessions may run concurrently. The first one in a process raises glibc's
@@ -125,6 +131,7 @@ class Registrar:
         num_threads: int | None = None,
         seed: int = 0,
         max_points: int = DEFAULT_MAX_POINTS,
+        cloud_cache: int = CLOUD_CACHE_SIZE,
     ) -> None:
         if model is None:
             if not DEFAULT_MODEL_PATH.is_file():
@@ -137,6 +144,8 @@ class Registrar:
             raise InputShapeError(f"max_points must be an integer >= {MIN_MAX_POINTS}, got {max_points!r}")
         if not _is_int(seed) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+        if not _is_int(cloud_cache) or cloud_cache < 0:
+            raise ConfigError(f"cloud_cache must be an integer >= 0 (clouds kept), got {cloud_cache!r}")
         if num_threads is not None and not _is_int(num_threads):
             raise ConfigError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
         keep_freed_memory()  # process-wide, once: m23d_infer.memory
@@ -148,6 +157,7 @@ class Registrar:
         self.config = self.info.config
         self.seed = int(seed)
         self.max_points = int(max_points)
+        self.clouds = CloudCache(int(cloud_cache))
         h, w = self.config.image_size()
         self.image_patches = image_patches(h, w, self.config.patches)
 
@@ -260,25 +270,34 @@ class Registrar:
             prepared = prepare_image(image, K, cfg.image_size())
             depth_model = self._resize_depth(depth, prepared.original_hw)
             dist = validate_distortion(dist)
+        key, known = None, None  # the cloud's cache key and its prepared entry, when it was seen before
         with timer("voxel"):
             if prior is None:
-                points0, centre = self._prepare_cloud(cloud)
+                pts = validate_cloud(cloud, dtype=np.float64)
+                if self.clouds.size:
+                    key = cloud_key(pts)
+                    known = self.clouds.get(key)
+                points0, centre = (known.points0, known.centre) if known else self._prepare_cloud(pts)
+                del pts
             else:
                 points0, centre, n_frustum, reason = self._prepare_prior_cloud(cloud, prior, prepared.K)
                 prior_fields = {"prior_used": True, "prior_points": n_frustum}
                 if reason:
                     return self._failure(reason, timer, total_start, **prior_fields)
         with timer("pyramid"):
-            pyramid = build_point_pyramid(points0, cfg.points, self.info.neighbor_limits)
+            pyramid = known.pyramid if known else build_point_pyramid(points0, cfg.points, self.info.neighbor_limits)
         with timer("partition"):
-            point_patches = partition_points(pyramid.points[0], pyramid.points[-1], cfg.patches)
+            point_patches = (
+                known.patches if known else partition_points(pyramid.points[0], pyramid.points[-1], cfg.patches)
+            )
             img_valid = image_node_valid(depth_model, self.image_patches, cfg.patches)
+        if key is not None and known is None:
+            self.clouds.put(key, PreparedCloud(points0, centre, pyramid, point_patches))
         reason = self._no_patches(point_patches.node_valid, img_valid, len(points0))
         if reason:
-            return self._failure(reason, timer, total_start, **prior_fields)
+            return self._failure(reason, timer, total_start, cloud_reused=known is not None, **prior_fields)
         with timer("graph"):
-            inputs = {"image": prepared.tensor, **pyramid.graph_inputs()}
-            out = self.graph.run(inputs)
+            out = self._run_graph(prepared.tensor, pyramid, known)
         with timer("coarse"):
             coarse = coarse_match(
                 out["img_coarse"], out["pcd_coarse"], img_valid, point_patches.node_valid, cfg.matching
@@ -370,12 +389,23 @@ class Registrar:
             confidence=self._confidence_of(depth_fields, color_fields, inliers) if success else 0.0,
             inlier_coverage=coverage,
             timings=t,
+            cloud_reused=known is not None,
             **prior_fields,
             **depth_fields,
             **color_fields,
         )
 
     # ---- helpers ----
+    def _run_graph(self, image_tensor: np.ndarray, pyramid, known: PreparedCloud | None) -> dict[str, np.ndarray]:
+        """The graph's outputs; for a cloud seen before (``known``), its cloud part is run once and kept, and
+        each call runs the image part and the head on it (the same outputs to the bit: graph_parts)."""
+        if known is not None:
+            if known.features is None:
+                known.features = self.graph.run_cloud(pyramid.graph_inputs())
+            if known.features is not None:
+                return self.graph.run_with_cloud(image_tensor, known.features)
+        return self.graph.run({"image": image_tensor, **pyramid.graph_inputs()})
+
     def _colored_cloud(self, cloud, colors) -> tuple[np.ndarray, np.ndarray]:
         """The coloured cloud (colour pose, coloured ICP): (M, 3) float64 points with their (M, 3) uint8 colours, the
         rows with finite coordinates (as ``validate_cloud`` keeps them) and a colour (alpha > 0)."""
@@ -480,10 +510,10 @@ class Registrar:
             search_best=best_index,
         )
 
-    def _prepare_cloud(self, cloud) -> tuple[np.ndarray, np.ndarray | None]:
-        """Validate, (re-centre,) voxelise and cap the cloud -> (stage-0 points f32, centre or None)."""
+    def _prepare_cloud(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Check, (re-centre,) voxelise and cap validated (N, 3) float64 points -> (stage-0 points f32, centre or
+        None)."""
         cfg = self.config
-        pts = validate_cloud(cloud, dtype=np.float64)
         check_cloud_extent(pts)
         points0, centre = self._voxelise(pts)
         need = cfg.patches.min_points_per_node + 1

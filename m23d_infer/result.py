@@ -56,6 +56,8 @@ class Registration:
             image-to-rendering matches behind them (at ``MatchingConfig.color_width_px``); None otherwise.
         pose_agreement_m: with ``depth_pose`` and ``color_pose``, the RMSE (m) between the two poses over the
             coloured points; None otherwise.
+        cloud_reused: the cloud was prepared by an earlier call of the same Registrar (``Registrar(cloud_cache=...)``):
+            its voxelisation, pyramid and partition were reused, and the graph's cloud part from its second reuse on.
         search_tried, search_best: with ``register(..., search=True)``, how many guesses of the cloud's frame
             were registered and the index of the one kept (``m23d_infer.hypotheses``); None without search.
     """
@@ -85,6 +87,7 @@ class Registration:
     color_inliers: int | None = None
     color_matches: int | None = None
     pose_agreement_m: float | None = None
+    cloud_reused: bool = False
 
     @property
     def R(self) -> np.ndarray:
@@ -128,6 +131,7 @@ class Registration:
             "color_inliers": self.color_inliers,
             "color_matches": self.color_matches,
             "pose_agreement_m": _float_or_none(self.pose_agreement_m),
+            "cloud_reused": bool(self.cloud_reused),
         }
 
 

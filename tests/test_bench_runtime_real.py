@@ -71,6 +71,7 @@ def _real_args(tmp_path, **changes) -> argparse.Namespace:
         spin=["on"],
         arena=["on"],
         malloc=["on"],
+        same_cloud=["off"],
         runs=1,
         warmup=0,
         model=None,
@@ -115,6 +116,20 @@ def test_real_mode_compares_the_malloc_thresholds(tmp_path):
     assert (off["num_inliers"], off["rre_deg"], off["rte_m"]) == (on["num_inliers"], on["rre_deg"], on["rte_m"])
     assert on["page_faults_per_call"] < off["page_faults_per_call"]  # the point of the thresholds
     assert "| malloc |" in format_real_table({"real": real, "runs": 1}).replace("  ", " ")
+
+
+@pytest.mark.slow
+def test_real_mode_times_the_cloud_reused(tmp_path):
+    from m23d_infer.graph import DEFAULT_MODEL_PATH
+
+    if not DEFAULT_MODEL_PATH.is_file() or not (SAMPLE / "image.png").is_file():
+        pytest.skip("no bundled model or sample")
+    real = run_real(_real_args(tmp_path, same_cloud=["off", "on"], warmup=2))  # the second call cuts the graph
+    assert [c["same_cloud"] for c in real["cases"]] == [False, True]
+    off, on = (c["runtime"] for c in real["cases"])
+    assert not off["cloud_reused"] and on["cloud_reused"]
+    assert (off["num_inliers"], off["rre_deg"], off["rte_m"]) == (on["num_inliers"], on["rre_deg"], on["rte_m"])
+    assert "| same cloud |" in format_real_table({"real": real, "runs": 1}).replace("  ", " ")
 
 
 @pytest.mark.slow

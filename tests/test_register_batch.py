@@ -89,9 +89,13 @@ def _lines(path) -> dict[str, dict]:
     return by_id
 
 
+#: What depends on the run, not the pair: the timings, and whether the worker had registered the pair's cloud before.
+RUN_KEYS = ("timings", "cloud_reused")
+
+
 def _same(a: dict, b: dict) -> bool:
-    """Equal lines up to the timings (the poses bit for bit: JSON floats round-trip)."""
-    return {k: v for k, v in a.items() if k != "timings"} == {k: v for k, v in b.items() if k != "timings"}
+    """Equal lines up to RUN_KEYS (the poses bit for bit: JSON floats round-trip)."""
+    return {k: v for k, v in a.items() if k not in RUN_KEYS} == {k: v for k, v in b.items() if k not in RUN_KEYS}
 
 
 # --------------------------------------------------------------------------- manifests

@@ -22,7 +22,8 @@ from m23d_infer.preprocess.pyramid import PointPyramid
 
 __all__ = ["CLOUD_CACHE_SIZE", "CloudCache", "PreparedCloud", "cloud_key"]
 
-#: Clouds a Registrar keeps by default (about 20 MB each at the 30,000-point cap, more with the graph's cloud part).
+#: Clouds a Registrar keeps by default. An entry holds ~7 MB at 4,600 stage-0 points (the real TUM frame: 5.6 MB of
+#: pyramid and patches, 1.5 MB of the graph's cloud part), ~45 MB at the 30,000-point cap.
 CLOUD_CACHE_SIZE = 4
 
 
@@ -58,11 +59,12 @@ def _read_only(value) -> None:
             _read_only(v)
 
 
-def cloud_key(points: np.ndarray) -> bytes:
-    """A digest of (N, 3) points' shape, dtype and values (BLAKE2b, 16 bytes)."""
+def cloud_key(points: np.ndarray, context: str = "") -> bytes:
+    """A digest of (N, 3) points' shape, dtype and values and of ``context`` (what else the preparation depends on:
+    the Registrar's cap, seed and configs), BLAKE2b, 16 bytes."""
     points = np.ascontiguousarray(points)
     h = hashlib.blake2b(digest_size=16)
-    h.update(repr((points.shape, points.dtype.str)).encode())
+    h.update(repr((points.shape, points.dtype.str, context)).encode())
     h.update(memoryview(points).cast("B"))
     return h.digest()
 
@@ -77,6 +79,11 @@ class CloudCache:
 
     def __len__(self) -> int:
         return len(self._entries)
+
+    def entries(self) -> list[PreparedCloud]:
+        """The entries kept, least recently used first."""
+        with self._lock:
+            return list(self._entries.values())
 
     def get(self, key: bytes) -> PreparedCloud | None:
         with self._lock:

@@ -116,7 +116,8 @@ class Registrar:
             registered again without a prior (same points, by content) skips voxelisation, the neighbour pyramid
             and the partition, and from its second reuse on the graph runs only its image part and head
             (:mod:`m23d_infer.cloud_cache`, :mod:`m23d_infer.graph_parts`): the same pose, to the bit
-            (``Registration.cloud_reused`` says when it happened).
+            (``Registration.cloud_reused`` says when it happened). ``search`` registers one cloud per guess, so
+            reusing a cloud across searches needs ``cloud_cache`` of at least their number.
 
     One Registrar may be shared by several threads: ``register`` keeps no per-call state on the
     object and ONNX Runtime sessions may run concurrently. The first one in a process raises glibc's
@@ -275,7 +276,7 @@ class Registrar:
             if prior is None:
                 pts = validate_cloud(cloud, dtype=np.float64)
                 if self.clouds.size:
-                    key = cloud_key(pts)
+                    key = cloud_key(pts, repr((self.max_points, self.seed, cfg.points, cfg.patches)))
                     known = self.clouds.get(key)
                 points0, centre = (known.points0, known.centre) if known else self._prepare_cloud(pts)
                 del pts

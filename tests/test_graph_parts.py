@@ -101,8 +101,8 @@ def test_a_cloud_registered_again_is_reused_and_gives_the_same_registration(tiny
     for r in runs[:2]:
         _identical(r, reference)
     _identical(runs[2], other_reference)
-    entry = reg.clouds.get(cloud_key(np.asarray(cloud, np.float64)))
-    assert entry is not None and entry.features is not None  # the graph's cloud part ran once and was kept
+    (entry,) = reg.clouds.entries()
+    assert entry.features is not None  # the graph's cloud part ran once and was kept
     assert not entry.points0.flags.writeable and not entry.pyramid.neighbors[0].flags.writeable
     assert len(built) == 1 and runs[1].to_dict()["cloud_reused"] is True
     assert "cloud_reused" in REGISTER_KEYS
@@ -120,6 +120,8 @@ def test_what_is_not_reused(tiny_model_path, tiny_scene):
     assert not reg.register(image, points, K).cloud_reused
     T = np.eye(4)
     assert not reg.register(image, points, K, T_init=T).cloud_reused  # a prior crops the cloud per call
+    reg.max_points = len(points) // 2  # what the preparation depends on is part of the key
+    assert not reg.register(image, points, K).cloud_reused
     off = Registrar(tiny_model_path, num_threads=2, cloud_cache=0)
     assert not any(off.register(image, cloud, K).cloud_reused for _ in range(2))
     for bad in (-1, 1.5, "4", None):
@@ -136,6 +138,7 @@ def test_the_lru_keeps_the_most_recently_used(tiny_model_path):
     cache.put(b"c", entries[b"c"])
     assert cache.get(b"b") is None and cache.get(b"a") is not None and len(cache) == 2
     assert cloud_key(np.zeros((2, 3))) != cloud_key(np.zeros((3, 2))) != cloud_key(np.zeros((2, 3), np.float32))
+    assert cloud_key(np.zeros((2, 3)), "a") != cloud_key(np.zeros((2, 3)), "b")
 
 
 class _Empty:

@@ -78,8 +78,7 @@ class _Clock:
 def profile(args_refine: tuple, runs: int) -> dict:
     import cv2
 
-    from m23d.bench.runtime import REFERENCE_POSE_TOL
-    from m23d_infer.metrics import rotation_error_deg
+    from m23d.bench.runtime import REFERENCE_POSE_TOL, same_pose_as_reference
     from m23d_infer.postprocess import refine
 
     clock = _Clock()
@@ -132,12 +131,7 @@ def profile(args_refine: tuple, runs: int) -> dict:
         for owner, name, f in saved:
             setattr(owner, name, f)
     a, b = poses["reference"], poses["fast"]
-    same = bool(
-        np.radians(rotation_error_deg(b.R, a.R)) < REFERENCE_POSE_TOL
-        and np.abs(a.t - b.t).max() < REFERENCE_POSE_TOL
-        and a.radii == b.radii
-        and a.num_matches == b.num_matches
-    )
+    same = same_pose_as_reference(b.R, b.t, a.R, a.t) and a.radii == b.radii and a.num_matches == b.num_matches
     out = {"runs": runs, "same_pose": same, "pose_tol": REFERENCE_POSE_TOL, "radii": list(b.radii)}
     out["num_matches"] = b.num_matches
     for v, kinds in parts.items():

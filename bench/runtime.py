@@ -63,6 +63,15 @@ REAL_SHIFT = {"angle_deg": 5.0, "axis": (1.0, 2.0, 3.0), "t": (0.05, -0.03, 0.10
 REFERENCE_POSE_TOL = 1e-6
 
 
+def same_pose_as_reference(R, t, R_ref, t_ref) -> bool:
+    """(R, t) lies within ``REFERENCE_POSE_TOL`` of the reference's: the rotation angle between them (rad) and the
+    translation's distance (m)."""
+    from m23d_infer.metrics import rotation_error_deg, translation_error
+
+    angle = np.radians(rotation_error_deg(np.asarray(R), np.asarray(R_ref)))
+    return bool(angle < REFERENCE_POSE_TOL and translation_error(np.asarray(t), np.asarray(t_ref)) < REFERENCE_POSE_TOL)
+
+
 def _stats(values) -> dict:
     v = np.asarray(values, dtype=float)
     return {
@@ -293,10 +302,8 @@ def worker_real(
         }
         out["reference_pose_difference"] = difference
         # the fits differ (numpy vs OpenCV's, both at the same minimum): the poses agree within REFERENCE_POSE_TOL
-        out["same_as_reference"] = bool(
-            np.array_equal(ref.inliers, r.inliers)
-            and np.radians(difference["rotation_deg"]) < REFERENCE_POSE_TOL
-            and difference["translation_m"] < REFERENCE_POSE_TOL
+        out["same_as_reference"] = np.array_equal(ref.inliers, r.inliers) and same_pose_as_reference(
+            T[:3, :3], T[:3, 3], T_ref[:3, :3], T_ref[:3, 3]
         )
     return out
 

@@ -271,6 +271,7 @@ class Registrar:
             prepared = prepare_image(image, K, cfg.image_size())
             depth_model = self._resize_depth(depth, prepared.original_hw)
             dist = validate_distortion(dist)
+            photo = rgb_image(image) if use_colors else None  # (H, W, 3) uint8 RGB: colour pose, coloured ICP
         key, known = None, None  # the cloud's cache key and its prepared entry, when it was seen before
         with timer("voxel"):
             if prior is None:
@@ -325,7 +326,7 @@ class Registrar:
                     fine.pixels,
                     matched_points,
                     prepared.K,
-                    None if colored is None else (image, frame, colored[1]),
+                    None if colored is None else (photo, frame, colored[1]),
                 )
 
         sx, sy = prepared.scale
@@ -366,7 +367,7 @@ class Registrar:
             with timer("color"):
                 # with depth_pose too, the colour pose gets no start from the depth pose: the two stay independent
                 T_image = T if pnp.success and not depth_pose else None
-                cp, color_ok, color_reason, color_fields = self._color_pose(image, K, colored, prior, T_image)
+                cp, color_ok, color_reason, color_fields = self._color_pose(photo, K, colored, prior, T_image)
             if cp.found:  # the correspondences reported are the colour pose's
                 pixels, points_out, scores, inliers = cp.pixels, cp.points, cp.scores, cp.inliers
                 coverage = inlier_coverage(pixels, inliers, prepared.original_hw, cfg.matching.coverage_grid)
@@ -421,16 +422,15 @@ class Registrar:
             )
         return np.ascontiguousarray(pts[keep, :3], dtype=np.float64), cols[keep]
 
-    def _color_pose(self, image, K, colored, prior, T_image) -> tuple[ColorPose, bool, str, dict]:
-        """``register(color_pose=True)`` in the cloud's own frame -> (colour pose, accepted, reason, fields)."""
+    def _color_pose(self, photo, K, colored, prior, T_image) -> tuple[ColorPose, bool, str, dict]:
+        """``register(color_pose=True)`` in the cloud's own frame (``photo``: the image as (H, W, 3) uint8 RGB) ->
+        (colour pose, accepted, reason, fields)."""
         m = self.config.matching
         if self._features is None:
             self._features = FeatureGraph(num_threads=self.num_threads)
         points, colors = colored
         starts = {} if T_image is None else {"image": T_image}
-        cp = color_pose(
-            rgb_image(image), np.asarray(K, np.float64), points, colors, m, self._features, prior, starts, self.seed
-        )
+        cp = color_pose(photo, np.asarray(K, np.float64), points, colors, m, self._features, prior, starts, self.seed)
         fields = {
             "pose_source": "image+color" if cp.start == "image" else "color",
             "color_inliers": int(cp.num_inliers),
@@ -656,7 +656,8 @@ class Registrar:
     ) -> tuple[PnPResult, dict]:
         """The RGB-D pose (``register(depth_pose=True)``) in the frame of ``points0``, as a PnPResult (inliers: the
         image matches within ``pnp_reprojection_px`` of it) and the Registration's depth fields. ``colored``:
-        (image, the coloured cloud points in the frame of ``points0``, their RGB) for the coloured ICP, or None."""
+        (the image as (H, W, 3) uint8 RGB, the coloured cloud points in the frame of ``points0``, their RGB) for the
+        coloured ICP, or None."""
         m, p = self.config.matching, self.config.patches
         depth = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0)
         cam = depth_points(depth, np.asarray(K, np.float64), p.max_depth, dist)
@@ -672,12 +673,12 @@ class Registrar:
             return replace(pnp, success=False, reason=dp.reason), fields
         T_cam = dp.T_cam_from_cloud
         if colored is not None and m.depth_color_voxel_m > 0:
-            image, points, colors = colored
+            photo, points, colors = colored
             v, u = depth_pixels(depth, p.max_depth)
             ref = refine_with_colors(
                 T_cam,
                 cam,
-                rgb_image(image)[v, u],
+                photo[v, u],
                 points,
                 colors,
                 m.depth_color_voxel_m,

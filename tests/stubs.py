@@ -38,3 +38,15 @@ def acceptance_record(kind="matched", scene="a", inl=50, n=100, cov=0.5, rmse=0.
         "rmse": rmse if kind == "matched" else math.inf,
         "reason": "",
     }
+
+
+def assert_same_registration(a, b) -> None:
+    """Two Registrations give the same pose, matches and verdict, bit for bit (timings aside)."""
+    for name in ("T_cam_from_cloud", "pixels", "points", "scores", "inliers"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert (a.success, a.reason, a.confidence, a.inlier_coverage) == (
+        b.success,
+        b.reason,
+        b.confidence,
+        b.inlier_coverage,
+    )

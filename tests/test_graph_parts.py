@@ -12,6 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from stubs import assert_same_registration as _identical
 
 from m23d_infer import Registrar, graph_io
 from m23d_infer.batch import REGISTER_KEYS
@@ -70,17 +71,6 @@ def test_the_bundled_models_parts_give_its_outputs_to_the_bit(frame, tmp_path):
     data = np.load(tmp_path / "inputs.npz")
     reg = Registrar(num_threads=2, cloud_cache=0)
     _same_outputs(reg.graph, _graph_inputs(reg, data["image"], data["cloud"], data["K"]))
-
-
-def _identical(a, b) -> None:
-    for field in ("T_cam_from_cloud", "pixels", "points", "scores", "inliers"):
-        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
-    assert (a.success, a.reason, a.confidence, a.inlier_coverage) == (
-        b.success,
-        b.reason,
-        b.confidence,
-        b.inlier_coverage,
-    )
 
 
 def test_a_cloud_registered_again_is_reused_and_gives_the_same_registration(tiny_model_path, tiny_scene, monkeypatch):

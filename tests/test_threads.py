@@ -13,6 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from stubs import assert_same_registration as _same
 
 import m23d_infer.registrar as registrar_module
 from m23d_infer import Registrar
@@ -29,20 +30,6 @@ def inputs(tiny_scene):
         keep = np.sort(rng.choice(len(cloud), 900 + 150 * i, replace=False))
         out.append((img, cloud[keep], K))
     return out
-
-
-def _same(a, b) -> None:
-    np.testing.assert_array_equal(a.T_cam_from_cloud, b.T_cam_from_cloud)
-    np.testing.assert_array_equal(a.pixels, b.pixels)
-    np.testing.assert_array_equal(a.points, b.points)
-    np.testing.assert_array_equal(a.scores, b.scores)
-    np.testing.assert_array_equal(a.inliers, b.inliers)
-    assert (a.success, a.reason, a.confidence, a.inlier_coverage) == (
-        b.success,
-        b.reason,
-        b.confidence,
-        b.inlier_coverage,
-    )
 
 
 @pytest.mark.slow

@@ -85,6 +85,7 @@ REGISTER_KEYS = (
     "depth_color_shift_m",
     "color_inliers",
     "color_matches",
+    "color_direct_shift_m",
     "pose_agreement_m",
     "cloud_reused",
 )

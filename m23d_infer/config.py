@@ -193,6 +193,11 @@ class MatchingConfig:
     color_min_cosine: float = 0.82
     color_reprojection_px: float = 3.0
     color_min_inliers: int = 15  # the rule chosen on val (bench/results/color_pose_calibration.json)
+    # then the winning pose refined against the photo's intensities at the coloured points' projections
+    # (m23d_infer.postprocess.photometric): color_direct_levels pyramid levels (the coarsest at 1/2**(levels-1);
+    # 0 = off), at most color_direct_iterations Gauss-Newton steps each; the verdict stays the inlier count's
+    color_direct_levels: int = 3
+    color_direct_iterations: int = 15
     # depth_pose and color_pose together: the RGB-D pose is accepted when the colour pose lies within this RMSE (m)
     # chosen on val with the coloured ICP on (bench/results/rgbd_color_calibration.json; geometry alone: 0.2,
     # bench/results/rgbd_color_calibration_geometric.json)
@@ -251,6 +256,8 @@ _MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "color_min_cosine": (-1.0, 1.0, True, True),
     "color_reprojection_px": (0.0, float("inf"), False, False),
     "color_min_inliers": (0, float("inf"), True, False),
+    "color_direct_levels": (0, 8, True, True),  # 0 = off
+    "color_direct_iterations": (1, float("inf"), True, False),
     "rgbd_color_agreement_m": (0.0, float("inf"), False, False),
 }
 

@@ -228,7 +228,9 @@ class Registrar:
                 from the cloud's frame or the prior's camera; ``success`` is then the colour pose's PnP inliers
                 against ``color_min_inliers``, ``pose_source`` "color" or "image+color", ``color_inliers`` and
                 ``color_matches`` its support, and ``pixels``/``points``/``inliers`` its image-to-cloud matches (not
-                the image model's). Not combined with ``search`` or a non-zero ``dist``. With ``depth_pose``
+                the image model's); the pose is PnP's refined against the photo's intensities
+                (:mod:`m23d_infer.postprocess.photometric`; ``color_direct_shift_m`` says how far). Not combined
+                with ``search`` or a non-zero ``dist``. With ``depth_pose``
                 too, both run independently and the RGB-D pose is returned, accepted only when both are and the
                 colour pose lies within ``rgbd_color_agreement_m`` RMSE of it (``pose_source`` "depth+color",
                 ``pose_agreement_m``).
@@ -435,6 +437,7 @@ class Registrar:
             "pose_source": "image+color" if cp.start == "image" else "color",
             "color_inliers": int(cp.num_inliers),
             "color_matches": int(cp.num_matches),
+            "color_direct_shift_m": float(cp.direct_shift_m) if cp.found else None,
         }
         if not cp.found:
             return cp, False, cp.reason, fields

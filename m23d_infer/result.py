@@ -54,6 +54,8 @@ class Registration:
             pose (RMS distance, m, of the depth points placed by the geometric and by the final pose); None otherwise.
         color_inliers, color_matches: with ``color_pose``, the PnP inliers of the colour pose and the
             image-to-rendering matches behind them (at ``MatchingConfig.color_width_px``); None otherwise.
+        color_direct_shift_m: with ``color_pose``, how far the direct refinement against the photo moved the colour
+            pose (RMS distance, m, of the points in view placed by PnP's and by the final pose); None otherwise.
         pose_agreement_m: with ``depth_pose`` and ``color_pose``, the RMSE (m) between the two poses over the
             coloured points; None otherwise.
         cloud_reused: the cloud was prepared by an earlier call of the same Registrar (``Registrar(cloud_cache=...)``):
@@ -86,6 +88,7 @@ class Registration:
     depth_color_shift_m: float | None = None
     color_inliers: int | None = None
     color_matches: int | None = None
+    color_direct_shift_m: float | None = None
     pose_agreement_m: float | None = None
     cloud_reused: bool = False
 
@@ -130,6 +133,7 @@ class Registration:
             "depth_color_shift_m": _float_or_none(self.depth_color_shift_m),
             "color_inliers": self.color_inliers,
             "color_matches": self.color_matches,
+            "color_direct_shift_m": _float_or_none(self.color_direct_shift_m),
             "pose_agreement_m": _float_or_none(self.pose_agreement_m),
             "cloud_reused": bool(self.cloud_reused),
         }

@@ -50,3 +50,13 @@ def assert_same_registration(a, b) -> None:
         b.confidence,
         b.inlier_coverage,
     )
+
+
+def rigid_pose(deg: float, axis, t) -> np.ndarray:
+    """(4, 4) camera-from-cloud pose: a turn of ``deg`` degrees about ``axis`` (any length), then ``t`` (m)."""
+    from m23d_infer.prior import axis_angle_matrix
+
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_matrix(np.asarray(axis, float), deg)
+    T[:3, 3] = t
+    return T

@@ -48,8 +48,9 @@ def test_rgbd_pose_with_the_cloud_colours_registers_a_real_val_frame(real_val_ro
 
 @pytest.mark.xfail(
     strict=True,
-    reason="a near miss: the colour pose is 3-4 deg (RMSE 0.19 m) off the ground truth on this pair, as on most "
-    "pairs of the sequence's first 50 frames (docs/BENCHMARKS.md, Photos and coloured clouds); a real val photo "
+    reason="a near miss: the colour pose is 3-4 deg (RMSE 0.23 m; 0.19 m before its direct refinement) off the "
+    "ground truth on this pair, as on most pairs of the sequence's first 50 frames (docs/BENCHMARKS.md, Photos and "
+    "coloured clouds); a real val photo "
     "it registers right is examples/tum-color (tests/test_readme.py). Strict: the marker goes once it passes",
 )
 def test_color_pose_registers_a_real_val_photo_without_depth(real_val_root):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from stubs import rigid_pose
 from typer.testing import CliRunner
 
 from bench.calibrate_color_pose import INLIER_GRID, choose_threshold, summarise
@@ -20,7 +21,6 @@ from m23d_infer.metrics import rmse
 from m23d_infer.postprocess.color_pose import color_pose, mutual_matches, view_rotations, working_size
 from m23d_infer.preprocess.render import BACKGROUND, point_spacing, render_cloud
 from m23d_infer.preprocess.validate import validate_colors
-from m23d_infer.prior import axis_angle_matrix
 from tests.test_own_depth import prepared  # noqa: F401  (the fixture)
 
 K_VGA = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
@@ -43,17 +43,10 @@ def _room(step: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
     return pts, palette[key].astype(np.uint8)
 
 
-def _pose(deg: float, axis, t) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = axis_angle_matrix(np.asarray(axis, float), deg)
-    T[:3, 3] = t
-    return T
-
-
 @pytest.fixture(scope="module")
 def room():
     pts, cols = _room()
-    T_gt = _pose(12.0, (0.2, 1.0, 0.1), (0.08, -0.04, 0.1))
+    T_gt = rigid_pose(12.0, (0.2, 1.0, 0.1), (0.08, -0.04, 0.1))
     photo = render_cloud(pts, cols, T_gt, K_VGA, (480, 640), point_spacing(pts)).rgb
     return pts, cols, T_gt, photo
 
@@ -196,6 +189,20 @@ def test_color_pose_registers_a_textured_room(room, features):
     assert np.array_equal(again.T_cam_from_cloud, cp.T_cam_from_cloud)  # seeded: bit for bit
 
 
+def test_color_pose_ends_with_the_direct_refinement(room, features):
+    """color_direct_levels = 0 gives PnP's pose; otherwise that pose, refined against the photo, is returned (the
+    photo is a rendering of splatted points here, so the refinement is tested on an exact photo in
+    tests/test_photometric.py) with the support and verdict PnP's."""
+    pts, cols, T_gt, photo = room
+    pnp_only = color_pose(photo, K_VGA, pts, cols, MatchingConfig(color_direct_levels=0), features)
+    direct = color_pose(photo, K_VGA, pts, cols, MatchingConfig(), features)
+    assert pnp_only.direct_shift_m == 0.0 and direct.direct_shift_m > 0.0
+    assert not np.array_equal(direct.T_cam_from_cloud, pnp_only.T_cam_from_cloud)
+    assert rmse(pts, direct.T_cam_from_cloud, pnp_only.T_cam_from_cloud) < 0.02
+    assert (direct.num_inliers, direct.num_matches) == (pnp_only.num_inliers, pnp_only.num_matches)
+    assert np.array_equal(direct.inliers, pnp_only.inliers)
+
+
 def test_views_that_show_no_point_skip_the_features_and_change_nothing(room, features, monkeypatch):
     """The search's empty views (the camera turned away from the cloud) are not run through XFeat: the pose is the
     same as when every view is."""
@@ -244,13 +251,14 @@ def test_registrar_color_pose(room):
     assert out.success and out.pose_source in ("color", "image+color")
     assert out.color_inliers >= MatchingConfig().color_min_inliers and out.timings["color"] > 0
     assert rmse(pts, out.T_cam_from_cloud, T_gt) < 0.02
+    assert out.color_direct_shift_m is not None and out.to_dict()["color_direct_shift_m"] == out.color_direct_shift_m
     # alpha 0 hides points: with every colour hidden there is nothing to render
     rgba = np.concatenate([cols, np.zeros((len(cols), 1), np.uint8)], axis=1)
     with pytest.raises(InputShapeError, match="have a colour"):
         reg.register(photo, pts, K_VGA, cloud_colors=rgba, color_pose=True)
     # a prior moves the search's base camera: the pose is still in the cloud's frame (a frame mix-up would put it
     # 0.1 m or more off; the two searches' paths differ, so their precision too, by about a pixel: ~1-2 cm)
-    prior = _pose(5.0, (1, 0, 0), (0.05, 0, 0))
+    prior = rigid_pose(5.0, (1, 0, 0), (0.05, 0, 0))
     shifted = reg.register(photo, pts, K_VGA, T_init=prior, cloud_colors=cols, color_pose=True)
     assert shifted.success and rmse(pts, shifted.T_cam_from_cloud, T_gt) < 0.04
 

@@ -117,3 +117,37 @@ def test_a_mirrored_cloud_is_still_caught_beside_a_weak_pose():
         seed=0,
     )
     assert not res.success and "mirrored cloud" in res.reason
+
+
+@pytest.mark.parametrize("mirrored_share", [0.0, 0.7, 1.0])
+def test_the_mirror_check_without_local_optimisation_gives_the_same_verdicts(mirrored_share, monkeypatch):
+    """The mirror check runs USAC without its local optimisation (it needs an inlier count only); with it, the
+    reference, the verdicts and the kind of reason are the same: weak true poses among outliers (accepted), and
+    clouds whose rows are mostly point-reflected (refused)."""
+    K = np.array([[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1.0]])
+    outcomes = {}
+    for variant in ("reference", "fast"):
+        solve = pnp._solve
+        if variant == "reference":
+            monkeypatch.setattr(pnp, "_solve", lambda *a, local_optim=True: solve(*a, local_optim=True))
+        got = []
+        for trial in range(4):
+            r = np.random.default_rng(100 * trial + int(mirrored_share * 10))
+            cam = r.uniform([-2, -1.5, 2], [2, 1.5, 6], (160, 3))
+            pix = cam @ K.T
+            pix = pix[:, :2] / pix[:, 2:] + r.normal(0, 0.5, (160, 2))
+            n_mirror = int(mirrored_share * 160)
+            pts = np.concatenate([-cam[:n_mirror], cam[n_mirror:]])  # some rows of a point-reflected cloud
+            noise = r.uniform([-3, -3, -3], [3, 3, 3], (240, 3))
+            res = pnp.solve_pnp(
+                np.concatenate([pix, r.uniform([0, 0], [640, 480], (240, 2))]),
+                np.concatenate([pts, noise]),
+                K,
+                None,
+                MatchingConfig(),
+                seed=0,
+            )
+            got.append((res.success, res.reason.split(" (")[0]))
+        monkeypatch.undo()
+        outcomes[variant] = got
+    assert outcomes["fast"] == outcomes["reference"]

@@ -14,8 +14,11 @@ cloud are compared in the image domain, with XFeat (trained on real photographs,
 2. **Refinement.** The ``color_starts`` best-supported views (and any extra start, e.g. the image model's pose)
    are rendered again from their pose at ``color_width_px`` and re-posed, ``color_rounds`` times; the pose with
    the most PnP inliers wins.
+3. **Direct refinement.** The winner is refined against the full photo's intensities at the coloured points'
+   projections (:mod:`m23d_infer.postprocess.photometric`, ``color_direct_levels``; 0 = off): PnP on keypoints of
+   a 320-px rendering leaves it a few pixels off.
 
-Acceptance (``MatchingConfig.color_min_inliers``) is the winner's inlier count.
+Acceptance (``MatchingConfig.color_min_inliers``) is the winner's inlier count (PnP's, step 2).
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ import numpy as np
 
 from m23d_infer.config import MatchingConfig
 from m23d_infer.feature_graph import CELL, FeatureGraph, Keypoints
+from m23d_infer.postprocess.color_icp import intensity
+from m23d_infer.postprocess.photometric import refine_photometric
 from m23d_infer.postprocess.pnp import solve_pnp
 from m23d_infer.preprocess.render import point_spacing, render_cloud
 from m23d_infer.prior import axis_angle_matrix
@@ -38,12 +43,14 @@ class ColorPose:
     """Outcome of :func:`color_pose`.
 
     Attributes:
-        T_cam_from_cloud: (4, 4) x_cam = R p + t, p in the frame of the points given (identity if not found).
+        T_cam_from_cloud: (4, 4) x_cam = R p + t, p in the frame of the points given (identity if not found): the
+            winning PnP pose after the direct refinement (step 3 of the module docstring).
         found: PnP found a pose from some view.
         num_inliers: PnP inliers of the winning pose (at ``color_width_px``), 0 if none.
         num_matches: image-rendering matches behind it.
         pixels: (K, 2) those matches' pixels in ``image`` (u, v); points: (K, 3) their cloud points (cloud frame, m);
-            scores: (K,) 0.5 (cos + 1) of their descriptors; inliers: (K,) bool, PnP's inliers.
+            scores: (K,) 0.5 (cos + 1) of their descriptors; inliers: (K,) bool, PnP's inliers (under PnP's pose).
+        direct_shift_m: how far the direct refinement moved the pose (RMS over the points in view, m; 0.0: off).
         start: which start won: "search" or the name of an extra start ("" if none).
         views: start views tried in the search.
         reason: why no pose was found ("" if one was).
@@ -60,6 +67,7 @@ class ColorPose:
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    direct_shift_m: float = 0.0
 
 
 def view_rotations(limit_deg: float, step_deg: float) -> list[np.ndarray]:
@@ -237,8 +245,15 @@ def color_pose(
         return ColorPose(np.eye(4), False, 0, 0, "", views, "PnP found no pose from the rendered views' matches")
     sx, sy = fine_hw[1] / hw[1], fine_hw[0] / hw[0]
     pixels = np.stack([(best.pixels[:, 0] + 0.5) / sx - 0.5, (best.pixels[:, 1] + 0.5) / sy - 0.5], axis=1)
+    T, shift = best.T, 0.0
+    if cfg.color_direct_levels > 0:
+        grey = intensity(image.reshape(-1, image.shape[-1])).reshape(hw).astype(np.float32)
+        direct = refine_photometric(
+            T, grey, K, points, intensity(colors), cfg.color_direct_levels, cfg.color_direct_iterations
+        )
+        T, shift = direct.T_cam_from_cloud, direct.shift_m
     return ColorPose(
-        best.T,
+        T,
         True,
         best.inliers,
         best.matches,
@@ -249,4 +264,5 @@ def color_pose(
         best.points,
         best.scores,
         np.asarray(best.inlier_mask, bool),
+        shift,
     )

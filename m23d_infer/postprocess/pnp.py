@@ -54,7 +54,10 @@ MIRROR_CHECK_BELOW = 0.5
 #: ... and fails the pose when the mirrored cloud has more than this many times its inliers.
 MIRROR_FACTOR = 2.0
 #: RANSAC iterations of the mirror check at most (5000 find a 10 %-inlier fit with 99 % probability); fewer
-#: when the fit to beat is strong (:func:`mirror_iterations`).
+#: when the fit to beat is strong (:func:`mirror_iterations`). The check runs USAC methods without their local
+#: optimisation: it needs only an inlier count, which the LM refinement after RANSAC re-counts anyway, and
+#: MAGSAC's sigma-consensus optimisation was ~85 % of its time (19.6 against 3.0 ms on the real TUM frame's 372
+#: correspondences; docs/BENCHMARKS.md, *The mirror check without USAC's local optimisation*).
 MIRROR_ITERATIONS = 5000
 #: Correspondences per RANSAC sample assumed by :func:`mirror_iterations` (P3P takes 3, plus 1 to choose
 #: among its solutions: the larger count, so the budget errs on the side of more iterations).
@@ -122,10 +125,12 @@ def _degenerate(pixels: np.ndarray, points: np.ndarray) -> str:
     return ""
 
 
-def _ransac(method, obj, img, K, dist, cfg: MatchingConfig, seed: int):
-    """One RANSAC call; returns (ok, rvec, tvec, inlier index array)."""
+def _ransac(method, obj, img, K, dist, cfg: MatchingConfig, seed: int, local_optim: bool = True):
+    """One RANSAC call; returns (ok, rvec, tvec, inlier index array). ``local_optim`` False: a USAC method without
+    its local optimisation (the mirror check's inlier count)."""
     if method in _USAC:
         score, lo = _USAC[method]
+        lo = lo if local_optim else cv2.LOCAL_OPTIM_NULL
         p = cv2.UsacParams()
         p.threshold = float(cfg.pnp_reprojection_px)
         p.confidence = float(cfg.pnp_confidence)
@@ -224,7 +229,7 @@ def solve_pnp(
             # point-reflected cloud -p: x_cam = R (-p) - t. A rigid pose explains only a few of them.
             budget = mirror_iterations(res.num_inliers, n, float(cfg.pnp_confidence))
             quick = replace(cfg, pnp_iterations=min(int(cfg.pnp_iterations), budget))
-            mirrored = _solve(method, -obj, img, Kd, dd, quick, seed, need)
+            mirrored = _solve(method, -obj, img, Kd, dd, quick, seed, need, local_optim=False)
             if mirrored.num_inliers >= need and mirrored.num_inliers > MIRROR_FACTOR * max(res.num_inliers, 1):
                 return PnPResult(
                     res.R,
@@ -242,11 +247,11 @@ def solve_pnp(
     return res
 
 
-def _solve(method, obj, img, Kd, dd, cfg: MatchingConfig, seed: int, need: int) -> PnPResult:
-    """RANSAC, then LM refinement on the inliers (twice); raises cv2.error."""
+def _solve(method, obj, img, Kd, dd, cfg: MatchingConfig, seed: int, need: int, local_optim: bool = True) -> PnPResult:
+    """RANSAC (``local_optim``: see :func:`_ransac`), then LM refinement on the inliers (twice); raises cv2.error."""
     n = len(img)
     thr = float(cfg.pnp_reprojection_px)
-    ok, rvec, tvec, _ = _ransac(method, obj, img, Kd, dd, cfg, seed)
+    ok, rvec, tvec, _ = _ransac(method, obj, img, Kd, dd, cfg, seed, local_optim)
     if not ok or rvec is None or not np.isfinite(rvec).all() or not np.isfinite(tvec).all():
         return _fail(n, "RANSAC found no pose consistent with the correspondences", method)
     R, _ = cv2.Rodrigues(rvec)

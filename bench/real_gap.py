@@ -144,14 +144,15 @@ def photo_ncc(pair, poses: list[np.ndarray], width: int = PHOTO_FIT_WIDTH) -> li
     count). The cloud's colours, spacing and the photo's gradients are computed once for all the poses."""
     import cv2
 
-    from m23d_infer.postprocess.color_pose import _resize, _scaled_K, working_size
+    from m23d_infer.postprocess.color_pose import _resize, working_size
+    from m23d_infer.preprocess.image import scale_intrinsics
     from m23d_infer.preprocess.render import point_spacing, render_cloud
 
     known = pair.cloud_colors[:, 3] > 0
     points, colors = pair.cloud[known], pair.cloud_colors[known, :3]
     spacing = point_spacing(points)
     hw = working_size(pair.image.shape[:2], width)
-    K = _scaled_K(pair.K, pair.image.shape[:2], hw)
+    K = scale_intrinsics(pair.K, hw[1] / pair.image.shape[1], hw[0] / pair.image.shape[0])
 
     def gradient(rgb):
         grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)

@@ -32,6 +32,7 @@ from m23d_infer.feature_graph import CELL, FeatureGraph, Keypoints
 from m23d_infer.postprocess.color_icp import intensity
 from m23d_infer.postprocess.photometric import refine_photometric
 from m23d_infer.postprocess.pnp import solve_pnp
+from m23d_infer.preprocess.image import scale_intrinsics
 from m23d_infer.preprocess.render import point_spacing, render_cloud
 from m23d_infer.prior import axis_angle_matrix
 
@@ -88,14 +89,6 @@ def working_size(hw: tuple[int, int], width: int) -> tuple[int, int]:
     return H, W
 
 
-def _scaled_K(K: np.ndarray, hw: tuple[int, int], out_hw: tuple[int, int]) -> np.ndarray:
-    sx, sy = out_hw[1] / hw[1], out_hw[0] / hw[0]
-    Ks = np.asarray(K, np.float64).copy()
-    Ks[0, 0], Ks[1, 1] = K[0, 0] * sx, K[1, 1] * sy
-    Ks[0, 2], Ks[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
-    return Ks
-
-
 def _resize(image: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     import cv2
 
@@ -130,7 +123,7 @@ class _Views:
 
     def __init__(self, features, image, K, hw, points, colors, spacing, cfg: MatchingConfig, top_k, px, seed):
         self.features, self.points, self.colors, self.spacing = features, points, colors, spacing
-        self.K = _scaled_K(K, image.shape[:2], hw)
+        self.K = scale_intrinsics(K, hw[1] / image.shape[1], hw[0] / image.shape[0])
         self.hw, self.top_k, self.seed = hw, top_k, seed
         self.pnp_cfg = replace(cfg, pnp_reprojection_px=float(px))
         self.keypoints: Keypoints = features.keypoints(_resize(image, hw), top_k)

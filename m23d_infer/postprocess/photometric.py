@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from m23d_infer.postprocess.depth_pose import pose_step
+from m23d_infer.preprocess.image import scale_intrinsics
 
 __all__ = ["DirectRefinement", "refine_photometric"]
 
@@ -81,11 +82,7 @@ def _level(grey: np.ndarray, K: np.ndarray, scale: int) -> tuple[np.ndarray, np.
     else:
         blurred = cv2.GaussianBlur(grey, (0, 0), 0.5 * scale)
         img = cv2.resize(blurred, (max(1, w // scale), max(1, h // scale)), interpolation=cv2.INTER_AREA)
-    Ks = np.asarray(K, np.float64).copy()
-    sx, sy = img.shape[1] / w, img.shape[0] / h
-    Ks[0, 0], Ks[1, 1] = K[0, 0] * sx, K[1, 1] * sy
-    Ks[0, 2], Ks[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
-    return img, Ks
+    return img, scale_intrinsics(K, img.shape[1] / w, img.shape[0] / h)
 
 
 def _sample(maps: list[np.ndarray], uv: np.ndarray) -> list[np.ndarray]:
@@ -165,14 +162,18 @@ def refine_photometric(
         iterations: Gauss-Newton steps per level at most.
     """
     T0 = np.asarray(T_cam_from_cloud, np.float64)
+    if levels <= 0:
+        return DirectRefinement(T0.copy(), 0.0, 0)
     T = T0.copy()
     grey = np.ascontiguousarray(grey, np.float32)
     points = np.asarray(points, np.float64)
     values = np.asarray(values, np.float64)
     done = 0
-    near0 = None
+    near0, full = None, None  # the start pose's points near the view; the full-size level (img, Ks)
     for level in reversed(range(int(levels))):
         img, Ks = _level(grey, K, 2**level)
+        if level == 0:
+            full = (img, Ks)
         h, w = img.shape
         gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3) / 8.0
         gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3) / 8.0
@@ -209,9 +210,7 @@ def refine_photometric(
         if not complete:
             break
         done += 1
-    if levels <= 0:
-        return DirectRefinement(T0.copy(), 0.0, 0)
-    img, Ks = _level(grey, K, 1)
+    img, Ks = full if full is not None else _level(grey, K, 1)
     before = _correlation(points, values, T0, img, Ks, ZBUFFER_CELL_PX)
     after = _correlation(points, values, T, img, Ks, ZBUFFER_CELL_PX)
     if not (after >= before):  # the photo agrees less (or cannot tell): keep the start pose

@@ -9,12 +9,21 @@
     python bench/calibrate_color_pose.py --with-depth --val kitchen-val=datasets/real/metadata/val_kitchen.pkl:1 \\
         --mismatch-from tum=datasets/real/metadata/val.pkl:9 --records D1.json     # and kitchen-train=train.pkl:5
     python bench/calibrate_color_pose.py --from-records bench/results/rgbd_color_calibration.json
+    # a coloured cloud in an unknown frame (register(..., search=True)): every cloud under the any protocol's seeded
+    # rigid transform, the up axis known
+    python bench/calibrate_color_pose.py --search --val kitchen-val=datasets/real/metadata/val_kitchen.pkl:2 \\
+        --test tum=datasets/real/metadata/val.pkl:9 --max-wrong 1 \\
+        --records bench/results/color_pose_search_calibration.json
 
 Every pair of each ``NAME=METADATA:EVERY`` subset (clouds coloured by ``m23d data colors``) is registered with
 ``Registrar.register(..., cloud_colors=..., color_pose=True)`` (the bundled model unless ``--model``), once as
 stored and once *mismatched*: the image against the cloud of a pair of another room (:func:`room`), drawn from all
 the subsets given (seeded), for which any pose is wrong. A record keeps the colour pose's PnP inliers and matches,
 whether a pose was found, its RMSE against the ground truth (inf when mismatched) and the seconds.
+
+With ``--search`` every cloud (matched or mismatched) is first moved by the ``any`` protocol's seeded rigid transform
+(:class:`m23d_infer.protocols.EvalProtocol`, the cloud's pair naming the draw) and registered with ``search=True`` and
+the up axis of the cloud's own pair (what a gravity-aligned map gives).
 
 With ``--with-depth`` each pair is registered with ``depth_pose`` and ``color_pose`` together, and the limit on the
 two poses' RMSE to each other (``rgbd_color_agreement_m``) is chosen the same way (``AGREEMENT_GRID``). In
@@ -88,15 +97,21 @@ def collect(
     with_depth: bool = False,
     pool: Sequence[Subset] = (),
     test_mismatched: bool = True,
+    search: bool = False,
 ) -> list[dict]:
     """Records of every (role, subset): each pair as stored, then mismatched against another room's cloud (from the
     subsets and ``pool``, whose own pairs are not registered). ``with_depth``: ``depth_pose`` and ``color_pose``
     together; the records add the two poses' agreement and whether each alone was accepted. ``test_mismatched``
-    False: the test subsets get no mismatched pairs (half the time)."""
+    False: the test subsets get no mismatched pairs (half the time). ``search``: the clouds in an unknown frame (the
+    module docstring)."""
     from m23d_infer.dataset import load_pair, metadata_root, read_metadata, subsample
+    from m23d_infer.evaluate import protocol_key
     from m23d_infer.metrics import rmse
     from m23d_infer.progress import progress_bar
+    from m23d_infer.protocols import EvalProtocol
     from m23d_infer.registrar import Registrar
+
+    moved = EvalProtocol("any", search=True, up_known=True) if search else EvalProtocol()
 
     registrar = Registrar(model, num_threads=1)
     if settings:
@@ -121,14 +136,19 @@ def collect(
         for role, name, img, cloud in jobs:
             t = time.perf_counter()
             depth = {"depth": img.depth, "depth_pose": True} if with_depth else {}
+            pp = moved.apply(cloud.cloud, cloud.T_cam_from_cloud, protocol_key(cloud))
             reg = registrar.register(
-                img.image, cloud.cloud, img.K, cloud_colors=cloud.cloud_colors, color_pose=True, **depth
+                img.image,
+                pp.cloud,
+                img.K,
+                cloud_colors=cloud.cloud_colors,
+                color_pose=True,
+                **depth,
+                **pp.register_kwargs(),
             )
             seconds = time.perf_counter() - t
             matched = img is cloud
-            err = (
-                rmse(cloud.cloud, reg.T_cam_from_cloud, img.T_cam_from_cloud) if matched and reg.pose_found else np.inf
-            )
+            err = rmse(pp.cloud, reg.T_cam_from_cloud, pp.T_gt) if matched and reg.pose_found else np.inf
             out.append(
                 {
                     "role": role,
@@ -241,6 +261,7 @@ def main(argv=None) -> int:
         action="store_true",
         help="depth_pose and color_pose together: calibrate rgbd_color_agreement_m instead",
     )
+    ap.add_argument("--search", action="store_true", help="every cloud in an unknown frame, register(search=True)")
     ap.add_argument("--records", default=None, help="write the records (and the result) here as JSON")
     ap.add_argument("--from-records", default=None, help="analyse these records instead of registering")
     ap.add_argument("--max-false-success", type=float, default=DEFAULT_MAX_FALSE_SUCCESS)
@@ -251,7 +272,8 @@ def main(argv=None) -> int:
         records = []
         for path in args.from_records.split(","):
             saved = json.loads(Path(path).read_text())
-            records += saved["records"]
+            # JSON has no infinity: a pair without a pose (or a mismatched one) was written with rmse null
+            records += [{**r, "rmse": float("inf") if r["rmse"] is None else r["rmse"]} for r in saved["records"]]
             settings = saved.get("settings", {})
         with_depth = bool(records) and "agreement" in records[0]
     else:
@@ -266,6 +288,7 @@ def main(argv=None) -> int:
             with_depth=args.with_depth,
             pool=pool,
             test_mismatched=not args.no_test_mismatched,
+            search=args.search,
         )
         with_depth = args.with_depth
     val = [r for r in records if r["role"] == "val"]
@@ -282,7 +305,7 @@ def main(argv=None) -> int:
     print(f"color_min_inliers = {th} ({verdict}); settings {settings or 'the defaults'}")
     print(table(records, th))
     if args.records and not args.from_records:
-        _write(args, {"color_min_inliers": th, "met": met}, settings, records)
+        _write(args, {"color_min_inliers": th, "met": met, "search": args.search}, settings, records)
     return 0
 
 

@@ -41,7 +41,8 @@ INIT_POSE_HELP = (
 SEARCH_HELP = (
     "The cloud's frame is unknown (a scan or map in its own frame, no prior): try guesses of the camera's "
     "heading about --up (about each axis without it; 6x the time), the cloud's centre ahead of the camera, "
-    "and keep the best-supported pose. Costs one registration per guess."
+    "and keep the best-supported pose. Costs one registration per guess; with --color-pose the guesses are "
+    "the colour search's start cameras, in one pass (not with --time-budget)."
 )
 
 
@@ -179,8 +180,8 @@ def register(
         raise fail(f"{flag} steers the search of the cloud's frame: add --search")
     if depth_pose and depth is None:
         raise fail("--depth-pose registers the image's depth to the cloud: add --depth DEPTH.png")
-    if (depth_pose or color_pose) and search:
-        raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
+    if depth_pose and search:
+        raise fail("--depth-pose finds the cloud's frame by itself (a global registration): drop --search")
     colors = read_cloud_colors(cloud) if color_pose or (depth_pose and color_icp) else None  # --depth-pose: its ICP
     if color_pose and colors is None:
         raise fail(f"--color-pose needs a coloured cloud, and {cloud} has no colours (a PLY with red/green/blue)")

@@ -83,8 +83,8 @@ def eval_command(
         prior_translation_m=prior_translation_m,
         flags={"search": search, "up_known": up_known},
     )
-    if (depth_pose or color_pose) and search:
-        raise fail("--depth-pose and --color-pose find the cloud's frame by themselves: drop --search")
+    if depth_pose and search:
+        raise fail("--depth-pose finds the cloud's frame by itself (a global registration): drop --search")
     from m23d_infer.dataset import check_files, metadata_root, read_metadata, subsample
     from m23d_infer.evaluate import evaluate
 

@@ -182,6 +182,9 @@ class MatchingConfig:
     # color_rounds times at color_width_px with color_keypoints; mutual matches of cosine >= color_min_cosine,
     # PnP inliers within color_reprojection_px (at color_width_px); accepted with color_min_inliers inliers.
     color_search_limit_deg: float = 90.0
+    # with search=True (a cloud in an unknown frame) the bases are the frame search's guesses, each looking at the
+    # cloud's centre, and each is turned only within this
+    color_frame_search_limit_deg: float = 30.0
     color_search_step_deg: float = 30.0
     color_search_points: int = 30000  # 0 = all
     color_search_width_px: int = 160
@@ -245,6 +248,7 @@ _MATCHING_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "depth_color_distance_m": (0.0, float("inf"), False, False),
     "depth_color_geometric_weight": (0.0, 1.0, True, True),
     "color_search_limit_deg": (0.0, 180.0, True, True),
+    "color_frame_search_limit_deg": (0.0, 180.0, True, True),
     "color_search_step_deg": (0.0, 180.0, False, True),
     "color_search_points": (0, float("inf"), True, False),
     "color_search_width_px": (8, float("inf"), True, False),

@@ -204,12 +204,13 @@ class Registrar:
                 seen from each guess of :func:`m23d_infer.hypotheses.pose_hypotheses` (headings about
                 ``up``, or about each axis without one) and keep the accepted pose with the most inliers
                 (else the found pose with the most). ``search_tried`` / ``search_best`` report it, and
-                ``timings`` are the sums over the guesses tried. Not combined with ``T_init``.
+                ``timings`` are the sums over the guesses tried. Not combined with ``T_init``. With
+                ``color_pose`` the guesses are the colour search's base cameras instead (one pass, below).
             up: with ``search``, the cloud frame's up axis ("z", "-y", ... or a 3-vector); None: unknown.
             camera_up: with ``search``, the up direction in the camera frame (an IMU's gravity, negated);
                 None: a level camera, the image's up (0, -1, 0).
             time_budget_s: with ``search``, stop trying guesses once this many seconds have passed
-                (the guess running then is finished); None: try them all.
+                (the guess running then is finished); None: try them all. Not with ``color_pose``.
             depth_pose: an RGB-D registration (needs ``depth``): the depth, back-projected into the camera frame,
                 is registered to the cloud (:mod:`m23d_infer.postprocess.depth_pose`: FPFH + RANSAC + ICP, with
                 the image model's pose as a second ICP start); ``success`` is then the ICP's fitness and the matched
@@ -229,8 +230,12 @@ class Registrar:
                 against ``color_min_inliers``, ``pose_source`` "color" or "image+color", ``color_inliers`` and
                 ``color_matches`` its support, and ``pixels``/``points``/``inliers`` its image-to-cloud matches (not
                 the image model's); the pose is PnP's refined against the photo's intensities
-                (:mod:`m23d_infer.postprocess.photometric`; ``color_direct_shift_m`` says how far). Not combined
-                with ``search`` or a non-zero ``dist``. With ``depth_pose``
+                (:mod:`m23d_infer.postprocess.photometric`; ``color_direct_shift_m`` says how far). With
+                ``search`` (a coloured scan in its own frame) the start views are the frame search's guesses
+                (cameras around the cloud, looking at its centre), each turned up to
+                ``color_frame_search_limit_deg``, all in one search (``search_tried``: the guesses,
+                ``search_best``: the one whose view won); the image model's pose is then no start. Not combined
+                with a non-zero ``dist``. With ``depth_pose``
                 too, both run independently and the RGB-D pose is returned, accepted only when both are and the
                 colour pose lies within ``rgbd_color_agreement_m`` RMSE of it (``pose_source`` "depth+color",
                 ``pose_agreement_m``).
@@ -255,16 +260,24 @@ class Registrar:
                     "color_pose does not model lens distortion: undistort the image (cv2.undistort) and pass dist=None"
                 )
         if search:
-            if depth_pose or color_pose:
-                raise ConfigError("depth_pose and color_pose find the cloud's frame by themselves: drop search")
+            if depth_pose:
+                raise ConfigError("depth_pose finds the cloud's frame by itself (a global registration): drop search")
             if T_init is not None:
                 raise ConfigError("search and T_init do not go together: a prior already says where the camera is")
-            return self._register_search(image, cloud, K, depth, dist, up, camera_up, time_budget_s)
-        if up is not None or camera_up is not None or time_budget_s is not None:
+            if not color_pose:
+                return self._register_search(image, cloud, K, depth, dist, up, camera_up, time_budget_s)
+            if time_budget_s is not None:
+                raise ConfigError("time_budget_s bounds the image model's frame search; color_pose's is one pass")
+        elif up is not None or camera_up is not None or time_budget_s is not None:
             raise ConfigError("up, camera_up and time_budget_s only apply with search=True")
         cfg = self.config
         use_colors = color_pose or (depth_pose and cloud_colors is not None)
         colored = self._colored_cloud(cloud, cloud_colors) if use_colors else None
+        color_bases = None  # color_pose with search: the frame search's guesses as the colour search's bases
+        if search:
+            cam_up = IMAGE_UP if camera_up is None else parse_up(camera_up)
+            m = cfg.matching
+            color_bases = pose_hypotheses(colored[0], up, m.search_headings, m.search_distance_m, cam_up)
         prior = None if T_init is None else check_prior(T_init)
         prior_fields: dict = {}  # the Registration's prior_* fields (none without a prior)
         timer = _Timer()
@@ -367,9 +380,13 @@ class Registrar:
         scores = np.asarray(fine.scores, dtype=np.float32)
         if color_pose:
             with timer("color"):
-                # with depth_pose too, the colour pose gets no start from the depth pose: the two stay independent
-                T_image = T if pnp.success and not depth_pose else None
-                cp, color_ok, color_reason, color_fields = self._color_pose(photo, K, colored, prior, T_image)
+                # with depth_pose too, the colour pose gets no start from the depth pose: the two stay independent;
+                # in an unknown frame (search) the image model's pose is no start either (it saw the cloud unmoved)
+                T_image = T if pnp.success and not depth_pose and color_bases is None else None
+                base = prior if color_bases is None else color_bases
+                cp, color_ok, color_reason, color_fields = self._color_pose(photo, K, colored, base, T_image)
+                if color_bases is not None:
+                    color_fields.update(search_tried=len(color_bases), search_best=cp.base if cp.base >= 0 else None)
             if cp.found:  # the correspondences reported are the colour pose's
                 pixels, points_out, scores, inliers = cp.pixels, cp.points, cp.scores, cp.inliers
                 coverage = inlier_coverage(pixels, inliers, prepared.original_hw, cfg.matching.coverage_grid)
@@ -424,15 +441,15 @@ class Registrar:
             )
         return np.ascontiguousarray(pts[keep, :3], dtype=np.float64), cols[keep]
 
-    def _color_pose(self, photo, K, colored, prior, T_image) -> tuple[ColorPose, bool, str, dict]:
-        """``register(color_pose=True)`` in the cloud's own frame (``photo``: the image as (H, W, 3) uint8 RGB) ->
-        (colour pose, accepted, reason, fields)."""
+    def _color_pose(self, photo, K, colored, base, T_image) -> tuple[ColorPose, bool, str, dict]:
+        """``register(color_pose=True)`` in the cloud's own frame (``photo``: the image as (H, W, 3) uint8 RGB;
+        ``base``: the prior, None, or the frame search's guesses) -> (colour pose, accepted, reason, fields)."""
         m = self.config.matching
         if self._features is None:
             self._features = FeatureGraph(num_threads=self.num_threads)
         points, colors = colored
         starts = {} if T_image is None else {"image": T_image}
-        cp = color_pose(photo, np.asarray(K, np.float64), points, colors, m, self._features, prior, starts, self.seed)
+        cp = color_pose(photo, np.asarray(K, np.float64), points, colors, m, self._features, base, starts, self.seed)
         fields = {
             "pose_source": "image+color" if cp.start == "image" else "color",
             "color_inliers": int(cp.num_inliers),

@@ -243,8 +243,8 @@ def test_registrar_color_pose(room):
         reg.register(photo, pts, K_VGA, color_pose=True)
     with pytest.raises(ConfigError, match="undistort"):
         reg.register(photo, pts, K_VGA, dist=np.array([0.1, 0, 0, 0]), cloud_colors=cols, color_pose=True)
-    with pytest.raises(ConfigError, match="drop search"):
-        reg.register(photo, pts, K_VGA, search=True, cloud_colors=cols, color_pose=True)
+    with pytest.raises(ConfigError, match="one pass"):
+        reg.register(photo, pts, K_VGA, search=True, time_budget_s=5.0, cloud_colors=cols, color_pose=True)
     with pytest.raises(InputShapeError, match="colours for"):
         reg.register(photo, pts, K_VGA, cloud_colors=cols[:-1], color_pose=True)
     out = reg.register(photo, pts, K_VGA, cloud_colors=cols, color_pose=True)
@@ -261,6 +261,28 @@ def test_registrar_color_pose(room):
     prior = rigid_pose(5.0, (1, 0, 0), (0.05, 0, 0))
     shifted = reg.register(photo, pts, K_VGA, T_init=prior, cloud_colors=cols, color_pose=True)
     assert shifted.success and rmse(pts, shifted.T_cam_from_cloud, T_gt) < 0.04
+
+
+def test_registrar_color_pose_in_an_unknown_frame(room):
+    """The room in a frame turned by 150 deg and moved 3 m, so that it lies behind the frame's origin: the colour
+    search from the cloud's frame sees nothing of it; with search=True the frame search's guesses (level cameras
+    about the known up) are its bases."""
+    from m23d_infer import Registrar
+    from m23d_infer.protocols import invert
+
+    pts, cols, T_gt, photo = room
+    G = rigid_pose(150.0, (0.1, 1.0, 0.05), (0.3, -0.2, -3.0))
+    moved = pts @ G[:3, :3].T + G[:3, 3]
+    T_moved = T_gt @ invert(G)
+    up = G[:3, :3] @ np.array([0.0, -1.0, 0.0])  # the room's up (-y of the camera it was built around), moved
+    reg = Registrar(num_threads=1)
+    lost = reg.register(photo, moved, K_VGA, cloud_colors=cols, color_pose=True)
+    assert not (lost.success and rmse(moved, lost.T_cam_from_cloud, T_moved) < 0.1)
+    found = reg.register(photo, moved, K_VGA, search=True, up=up, cloud_colors=cols, color_pose=True)
+    assert found.success and found.pose_source == "color"
+    assert rmse(moved, found.T_cam_from_cloud, T_moved) < 0.02
+    assert found.search_tried == MatchingConfig().search_headings and 0 <= found.search_best < found.search_tried
+    assert found.to_dict()["search_tried"] == found.search_tried
 
 
 def test_validate_colors():
@@ -311,6 +333,8 @@ def test_cli_register_color_pose(tmp_path, room):
     assert rmse(pts, np.array(out["T_cam_from_cloud"]), T_gt) < 0.03
     res = runner.invoke(app, args[:2] + [str(tmp_path / "plain.ply")] + args[2:])
     assert res.exit_code != 0 and "has no colours" in res.output
+    res = runner.invoke(app, args[:2] + [str(tmp_path / "cloud.ply")] + args[2:] + ["--search", "--time-budget", "9"])
+    assert res.exit_code != 0 and "one pass" in res.output
 
 
 def test_calibration_threshold_choice():

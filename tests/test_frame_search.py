@@ -12,6 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from m23d.cli.app import app
+from m23d_infer.cloud_cache import CloudCache
 from m23d_infer.errors import ConfigError
 from m23d_infer.hypotheses import IMAGE_UP, UP_AXES, level_rotation, parse_up, pose_hypotheses
 from m23d_infer.io.readers import write_cloud_ply
@@ -83,7 +84,11 @@ def test_the_search_keeps_the_best_guess_and_composes_it_back(tiny_registrar, ti
     r = _searching(tiny_registrar, 3)
     reg = r.register(image, moved, K, search=True, up="-y")
     guesses = pose_hypotheses(moved, "-y", 3, r.config.matching.search_distance_m)
-    each = [r.register(image, to_frame(T, moved), K) for T in guesses]
+    # without the cloud cache, so that each guess runs the whole graph as in the search (a cache hit would run the
+    # cloud part's graph, loaded on its first use, and its timing would depend on which test used the cache first)
+    fresh = copy.copy(r)
+    fresh.clouds = CloudCache(0)
+    each = [fresh.register(image, to_frame(T, moved), K) for T in guesses]
     keys = [(e.success, e.pose_found, e.num_inliers) for e in each]
     best = max(range(3), key=lambda i: keys[i])
     assert reg.search_tried == 3 and reg.search_best == best

@@ -7,7 +7,9 @@ cloud are compared in the image domain, with XFeat (trained on real photographs,
 1. **Search.** The cloud is rendered (:func:`m23d_infer.preprocess.render.render_cloud`) at
    ``color_search_width_px`` from start views: the base camera (the cloud's frame, or the prior) turned about its
    own x and y axes by every multiple of ``color_search_step_deg`` within ``color_search_limit_deg`` (the camera
-   stays where it is; the matcher's protocol has the cloud near the camera's frame). The image's keypoints are
+   stays where it is; the matcher's protocol has the cloud near the camera's frame). For a cloud in an unknown
+   frame the bases are the frame search's guesses (:func:`m23d_infer.hypotheses.pose_hypotheses`: cameras around
+   the cloud looking at its centre), each turned within ``color_frame_search_limit_deg``. The image's keypoints are
    matched to each rendering's (mutual nearest descriptors, cosine >= ``color_min_cosine``); a keypoint of the
    rendering names the 3-D point drawn at its pixel, so the matches are 2-D/3-D correspondences, and PnP-RANSAC
    (:func:`m23d_infer.postprocess.pnp.solve_pnp`) poses each view.
@@ -54,6 +56,7 @@ class ColorPose:
         direct_shift_m: how far the direct refinement moved the pose (RMS over the points in view, m; 0.0: off).
         start: which start won: "search" or the name of an extra start ("" if none).
         views: start views tried in the search.
+        base: the index of the base camera whose view won (-1: an extra start won, or none).
         reason: why no pose was found ("" if one was).
     """
 
@@ -69,6 +72,7 @@ class ColorPose:
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     direct_shift_m: float = 0.0
+    base: int = -1
 
 
 def view_rotations(limit_deg: float, step_deg: float) -> list[np.ndarray]:
@@ -173,12 +177,19 @@ def color_pose(
     """The pose of the camera of ``image`` (H, W, 3) uint8 with intrinsics ``K`` (3, 3) against ``points``
     (N, 3) m coloured by ``colors`` (N, 3) uint8 (see the module docstring).
 
-    ``T_base``: the camera the search turns about (camera-from-cloud 4x4; None: the cloud's frame).
+    ``T_base``: the camera the search turns about (camera-from-cloud 4x4; None: the cloud's frame), or a sequence
+    of them (the frame search's guesses, each turned within ``color_frame_search_limit_deg``; the best views of all
+    go on to the refinement).
     ``extra_starts``: name -> camera-from-cloud 4x4 refined beside the search's best views.
     """
     points = np.asarray(points, np.float64)
     colors = np.asarray(colors, np.uint8)
-    base = np.eye(4) if T_base is None else np.asarray(T_base, np.float64)
+    if T_base is None or np.ndim(T_base) == 2:
+        bases = [np.eye(4) if T_base is None else np.asarray(T_base, np.float64)]
+        limit = cfg.color_search_limit_deg
+    else:
+        bases = [np.asarray(T, np.float64) for T in T_base]
+        limit = cfg.color_frame_search_limit_deg
     rng = np.random.default_rng(seed)
     search_pts, search_cols = points, colors
     if len(points) > cfg.color_search_points > 0:
@@ -201,15 +212,17 @@ def color_pose(
         seed,
     )
     scored = []
-    for k, R in enumerate(view_rotations(cfg.color_search_limit_deg, cfg.color_search_step_deg)):
-        T = base.copy()
-        T[:3, :3], T[:3, 3] = R @ base[:3, :3], R @ base[:3, 3]
-        posed = search.pose(T)
-        scored.append((posed.inliers, -k, posed.T if posed.T is not None else T))
+    turns = view_rotations(limit, cfg.color_search_step_deg)
+    for b, base in enumerate(bases):
+        for k, R in enumerate(turns):
+            T = base.copy()
+            T[:3, :3], T[:3, 3] = R @ base[:3, :3], R @ base[:3, 3]
+            posed = search.pose(T)
+            scored.append((posed.inliers, -(b * len(turns) + k), posed.T if posed.T is not None else T, b))
     views = len(scored)
     scored.sort(key=lambda s: (s[0], s[1]), reverse=True)
-    starts = [("search", T) for n, _, T in scored[: cfg.color_starts] if n > 0]
-    starts += list((extra_starts or {}).items())
+    starts = [("search", T, b) for n, _, T, b in scored[: cfg.color_starts] if n > 0]
+    starts += [(name, T, -1) for name, T in (extra_starts or {}).items()]
     if not starts:
         return ColorPose(np.eye(4), False, 0, 0, "", views, "no rendered view of the cloud matched the image")
     fine = _Views(
@@ -225,15 +238,15 @@ def color_pose(
         cfg.color_reprojection_px,
         seed,
     )
-    best, best_start = _Posed(None, 0, 0), ""
-    for name, T in starts:
+    best, best_start, best_base = _Posed(None, 0, 0), "", -1
+    for name, T, b in starts:
         for _ in range(cfg.color_rounds):
             posed = fine.pose(T)
             if posed.T is None:
                 break
             T = posed.T
             if posed.inliers > best.inliers:
-                best, best_start = posed, name
+                best, best_start, best_base = posed, name, b
     if best.T is None:
         return ColorPose(np.eye(4), False, 0, 0, "", views, "PnP found no pose from the rendered views' matches")
     sx, sy = fine_hw[1] / hw[1], fine_hw[0] / hw[0]
@@ -258,4 +271,5 @@ def color_pose(
         best.scores,
         np.asarray(best.inlier_mask, bool),
         shift,
+        best_base,
     )

@@ -61,7 +61,8 @@ class Registration:
         cloud_reused: the cloud was prepared by an earlier call of the same Registrar (``Registrar(cloud_cache=...)``):
             its voxelisation, pyramid and partition were reused, and the graph's cloud part from its second reuse on.
         search_tried, search_best: with ``register(..., search=True)``, how many guesses of the cloud's frame
-            were registered and the index of the one kept (``m23d_infer.hypotheses``); None without search.
+            were registered and the index of the one kept (``m23d_infer.hypotheses``; with ``color_pose``: the
+            guesses the colour search started from and the one whose view won); None without search.
     """
 
     T_cam_from_cloud: np.ndarray

@@ -275,9 +275,7 @@ class Registrar:
         colored = self._colored_cloud(cloud, cloud_colors) if use_colors else None
         color_bases = None  # color_pose with search: the frame search's guesses as the colour search's bases
         if search:
-            cam_up = IMAGE_UP if camera_up is None else parse_up(camera_up)
-            m = cfg.matching
-            color_bases = pose_hypotheses(colored[0], up, m.search_headings, m.search_distance_m, cam_up)
+            color_bases = self._frame_guesses(colored[0], up, camera_up)
         prior = None if T_init is None else check_prior(T_init)
         prior_fields: dict = {}  # the Registration's prior_* fields (none without a prior)
         timer = _Timer()
@@ -500,14 +498,19 @@ class Registrar:
             return n / (n + CONFIDENCE_HALF_INLIERS)
         return self._confidence(inliers)
 
+    def _frame_guesses(self, pts: np.ndarray, up, camera_up) -> list[np.ndarray]:
+        """The frame search's camera-from-cloud guesses for (N, 3) ``pts`` (:func:`pose_hypotheses` with the
+        model's ``search_headings`` and ``search_distance_m``; ``camera_up`` None: a level camera)."""
+        m = self.config.matching
+        cam_up = IMAGE_UP if camera_up is None else parse_up(camera_up)
+        return pose_hypotheses(pts, up, m.search_headings, m.search_distance_m, cam_up)
+
     def _register_search(self, image, cloud, K, depth, dist, up, camera_up, time_budget_s) -> Registration:
         """``register(search=True)``: every guess of the cloud's frame, the best supported pose."""
-        m = self.config.matching
         if time_budget_s is not None and not (_is_number(time_budget_s) and time_budget_s > 0):
             raise ConfigError(f"time_budget_s must be a positive number of seconds or None, got {time_budget_s!r}")
         pts = validate_cloud(cloud, dtype=np.float64)
-        cam_up = IMAGE_UP if camera_up is None else parse_up(camera_up)
-        guesses = pose_hypotheses(pts, up, m.search_headings, m.search_distance_m, cam_up)
+        guesses = self._frame_guesses(pts, up, camera_up)
         start = time.perf_counter()
         best, best_key, best_index, tried, timings = None, None, -1, 0, {}
         for i, T_h in enumerate(guesses):

@@ -2,8 +2,8 @@
 
     python bench/calibrate_color_pose.py --val kitchen-val=datasets/real/metadata/val_kitchen.pkl:1 \\
         --val kitchen-train=datasets/real/metadata/train.pkl:5 --test tum=datasets/real/metadata/val.pkl:3 \\
-        --max-wrong 1 --records bench/results/color_pose_calibration.json
-    python bench/calibrate_color_pose.py --from-records bench/results/color_pose_calibration.json --max-wrong 1
+        --records bench/results/color_pose_calibration.json
+    python bench/calibrate_color_pose.py --from-records bench/results/color_pose_calibration.json
     python bench/calibrate_color_pose.py --val ... --set color_width_px=640    # other MatchingConfig settings
     # depth_pose and color_pose together (rgbd_color_agreement_m): one process per subset, records merged
     python bench/calibrate_color_pose.py --with-depth --val kitchen-val=datasets/real/metadata/val_kitchen.pkl:1 \\
@@ -12,8 +12,7 @@
     # a coloured cloud in an unknown frame (register(..., search=True)): every cloud under the any protocol's seeded
     # rigid transform, the up axis known
     python bench/calibrate_color_pose.py --search --val kitchen-val=datasets/real/metadata/val_kitchen.pkl:2 \\
-        --test tum=datasets/real/metadata/val.pkl:9 --max-wrong 1 \\
-        --records bench/results/color_pose_search_calibration.json
+        --test tum=datasets/real/metadata/val.pkl:9 --records bench/results/color_pose_search_calibration.json
 
 Every pair of each ``NAME=METADATA:EVERY`` subset (clouds coloured by ``m23d data colors``) is registered with
 ``Registrar.register(..., cloud_colors=..., color_pose=True)`` (the bundled model unless ``--model``), once as
@@ -29,8 +28,9 @@ With ``--with-depth`` each pair is registered with ``depth_pose`` and ``color_po
 two poses' RMSE to each other (``rgbd_color_agreement_m``) is chosen the same way (``AGREEMENT_GRID``). In
 ``bench/results/rgbd_color_calibration.json`` (the RGB-D pose with its coloured ICP) the TUM records come from
 ``--test tum=datasets/real/metadata/val.pkl:3 --no-test-mismatched`` (beside a one-pair ``--val`` subset, dropped
-when the records were merged); in ``rgbd_color_calibration_geometric.json`` (before the coloured ICP) they were
-registered as a val subset of their own without mismatched pairs and relabelled ``test``.
+when the records were merged; in the kitchen-val records, made before ``color_min_inliers`` became 110,
+``color_ok`` was recomputed from their inliers); in ``rgbd_color_calibration_geometric.json`` (before the coloured
+ICP) they were registered as a val subset of their own without mismatched pairs and relabelled ``test``.
 
 The rule accepts a pose with at least ``color_min_inliers`` inliers. On the *val* records the chosen threshold is, of
 those at which at most ``--max-false-success`` (2 %) of the mismatched pairs and at most ``--max-wrong`` (5 %) of

@@ -3,10 +3,12 @@
     python -m m23d.data.make_color_example datasets/real --out examples/tum-color
 
 From a real split prepared by ``m23d data real`` and coloured by ``m23d data colors``: the pair of TUM fr1/rpy's
-``IMAGE_FRAME`` (a photo 9 s after the fragment's frames, so no pixel of it coloured the cloud) with the fragment of
+``IMAGE_FRAME`` (a photo 15 s after the fragment's frames, so no pixel of it coloured the cloud) with the fragment of
 frames ``FRAGMENT_FRAMES``. Writes ``image.jpg`` (the frame's JPEG, byte for byte), ``cloud.ply`` (the fragment's
 coloured points, all of them: the colour pose needs the density; binary float32 xyz + uint8 RGB), ``K.txt`` and
 ``gt_pose.txt`` (camera-from-cloud). TUM RGB-D is CC BY 4.0 (Sturm et al., IROS 2012); ``README.md`` credits it.
+Until 2026-12-18 the fragment was that of frames 25-49: the same photo's colour pose there is right but has 64 PnP
+inliers, below the rule calibrated since (110); against frames 50-74 it has 167.
 """
 
 from __future__ import annotations
@@ -23,11 +25,11 @@ from m23d_infer.errors import DataError
 
 SCENE = "tum-fr1-rpy"
 IMAGE_FRAME = 302
-FRAGMENT_FRAMES = [25, 49]
+FRAGMENT_FRAMES = [50, 74]
 CREDIT = """# A real photo and a coloured cloud of other frames (the colour pose's example)
 
 `image.jpg` is frame {image} of TUM RGB-D `freiburg1_rpy` (every second frame, as in `../shared/realdata`);
-`cloud.ply` is the fragment fused from the depth of frames {a}-{b} (about 9 s earlier), coloured by the colour
+`cloud.ply` is the fragment fused from the depth of frames {a}-{b} (about 15 s earlier), coloured by the colour
 images of those frames (never by `image.jpg`), {n} points; `K.txt` the ROS default intrinsics the split uses;
 `gt_pose.txt` the motion-capture ground truth, camera-from-cloud. Made by `python -m m23d.data.make_color_example`.
 

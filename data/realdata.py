@@ -36,10 +36,14 @@ Output::
 2D3D-MATR fragment length). Colour JPEGs are copied byte for byte (prepare reads ``.color.jpg``); all depth
 PNGs are millimetres (uint16, 0 = none), the depth scale of the metadata format.
 
-- RedKitchen: depth and pose copied as they are (65535 = invalid is read as 0 by ``read_depth``); K from its
-  ``camera-intrinsics.txt``. 7-Scenes' colour and depth cameras are not calibrated to each other: the colour
-  image is only about aligned with the depth under this K (a known limit of the dataset, kept as published
-  methods keep it).
+- RedKitchen: colour and pose copied as they are. 7-Scenes ships one K (its ``camera-intrinsics.txt``: fx = fy =
+  585), the depth camera's; its colour and depth cameras are not calibrated to each other. The photos were taken
+  by another camera, ``RealDataConfig.kitchen_color_camera`` = (525, 525, 320, 240): measured on the training
+  frames by photo-consistency (``bench/kitchen_color_camera.py``: one frame's depth points looked up in two
+  frames' photos agree best at f = 525-530, against 585). Each depth frame (mm; 65535 = invalid is read as 0 by
+  ``read_depth``) is warped into that camera (:func:`warp_depth`, same pose) and its K written, so colour, depth
+  and pose of a frame agree; the cameras' offset of a few cm is not modelled. ``kitchen_color_camera=None``
+  copies the depth as it is under 7-Scenes' K (the layout before 2026-12-18).
 - TUM fr1/rpy: colour and depth are associated by nearest timestamp, one to one, within
   ``max_time_difference`` (0.02 s), greedily by time difference as the benchmark's ``associate.py`` does
   (:func:`associate`), with its ``--offset`` set to the depth delay below; unmatched frames are dropped.
@@ -143,6 +147,9 @@ class RealDataConfig:
     max_gt_gap: float = 0.05  # s, the bracketing motion-capture samples of an interpolated pose
     tum_depth_delay: float = 0.02  # s, TUM fr1 depth timestamps lag the depth's capture (measured; docstring)
     warp_depth: bool = True  # warp TUM depth to the colour timestamp
+    # RedKitchen's colour camera (fx, fy, cx, cy; measured by bench/kitchen_color_camera.py, module docstring): the
+    # depth is warped into it. None: the depth kept as it is, the photos taken as shot by the depth camera (one K)
+    kitchen_color_camera: tuple[float, float, float, float] | None = (525.0, 525.0, 320.0, 240.0)
     fusion: str = "voxel"  # how fragments are fused (PrepareConfig.fusion: "voxel" or "tsdf")
 
     def offsets(self) -> list[int]:
@@ -165,6 +172,9 @@ class RealDataConfig:
             raise DataError(f"tail_fraction must be in (0, 1), got {self.tail_fraction}")
         if self.gap_frames is not None and self.gap_frames < 0:
             raise DataError(f"gap_frames must be >= 0, got {self.gap_frames}")
+        cam = self.kitchen_color_camera
+        if cam is not None and (len(cam) != 4 or not all(np.isfinite(c) and c > 0 for c in cam)):
+            raise DataError(f"kitchen_color_camera must be four positive numbers (fx, fy, cx, cy) or None, got {cam}")
         if self.max_frames is not None and self.max_frames < 1:
             raise DataError(f"max_frames must be >= 1, got {self.max_frames}")
         if not self.max_time_difference > 0 or not self.max_gt_gap > 0 or not abs(self.tum_depth_delay) < 1.0:
@@ -331,8 +341,11 @@ def interpolate_trajectory(
     return T, valid
 
 
-def warp_depth(depth: np.ndarray, K: np.ndarray, T_dst_from_src: np.ndarray) -> np.ndarray:
-    """Forward-warp a z-depth map (m, 0 = none) into another pose of the same camera.
+def warp_depth(
+    depth: np.ndarray, K: np.ndarray, T_dst_from_src: np.ndarray, K_dst: np.ndarray | None = None
+) -> np.ndarray:
+    """Forward-warp a z-depth map (m, 0 = none) of the camera ``K`` into another pose, and camera ``K_dst`` (None:
+    ``K``; the same image size).
 
     Each valid pixel is back-projected, moved by ``T_dst_from_src`` and splatted onto the pixels whose centres lie
     within half a pixel of its projection (1 to 4 pixels; exactly its own pixel under the identity); the
@@ -343,7 +356,7 @@ def warp_depth(depth: np.ndarray, K: np.ndarray, T_dst_from_src: np.ndarray) -> 
     v, u = np.nonzero(depth > 0)
     pts = backproject_pixels(np.stack([u, v], 1), depth[v, u], K)
     M = np.asarray(T_dst_from_src, np.float64)
-    K = np.asarray(K, np.float64)
+    K = np.asarray(K if K_dst is None else K_dst, np.float64)
     # written out: a BLAS (N, 3) @ (3, 3) product is far slower here (as in prepare.fuse_fragment)
     x, y, z = (pts[:, 0] * M[r, 0] + pts[:, 1] * M[r, 1] + pts[:, 2] * M[r, 2] + M[r, 3] for r in range(3))
     front = z > 1e-6
@@ -448,11 +461,14 @@ def convert_kitchen(
         if n_tail
         else [(KITCHEN, frames[:n_train])]
     )
+    cam = cfg.kitchen_color_camera
+    K_out = K if cam is None else np.array([[cam[0], 0.0, cam[2]], [0.0, cam[1], cam[3]], [0.0, 0.0, 1.0]])
     with progress_bar(total=n_train + n_tail, desc="convert 7-Scenes", unit="frame", enabled=progress) as bar:
         for scene, part in parts:
             out = raw / scene
-            atomic_write_bytes(out / INTRINSICS_FILE, _k_text(K))
-            lines = [f"# converted frame <- {seq} (7-Scenes RedKitchen, every 2nd recorded frame)"]
+            atomic_write_bytes(out / INTRINSICS_FILE, _k_text(K_out))
+            warped = "" if cam is None else "; depth warped into the colour camera of camera-intrinsics.txt"
+            lines = [f"# converted frame <- {seq} (7-Scenes RedKitchen, every 2nd recorded frame{warped})"]
             for k, fr in enumerate(part):
                 stem = f"frame-{fr:06d}"
                 dst = out / SEQ / f"frame-{k:06d}"
@@ -460,15 +476,23 @@ def convert_kitchen(
                     read_pose(seq / f"{stem}.pose.txt")  # a malformed pose stops the build, naming the file
                 except InputFileError as exc:
                     raise DataError(str(exc)) from None
-                for kind in ("color.jpg", "depth.png", "pose.txt"):
+                for kind in ("color.jpg", "pose.txt"):
                     atomic_write_bytes(Path(f"{dst}.{kind}"), (seq / f"{stem}.{kind}").read_bytes())
+                depth_src = seq / f"{stem}.depth.png"
+                if cam is None:
+                    atomic_write_bytes(Path(f"{dst}.depth.png"), depth_src.read_bytes())
+                else:
+                    depth = warp_depth(read_depth(depth_src, MM), K, np.eye(4), K_out)
+                    atomic_write_bytes(Path(f"{dst}.depth.png"), _png_bytes(_depth_mm(depth), depth_src))
                 lines.append(f"frame-{k:06d} {SEQ}/{stem}")
                 bar.update(1)
             atomic_write_bytes(out / "sources.txt", ("\n".join(lines) + "\n").encode())
     return {
         "source": str(src),
         "frames_source": len(frames),
-        "K": K.tolist(),
+        "K": K_out.tolist(),
+        "depth_K": K.tolist(),
+        "depth_warped_to_color_camera": cam is not None,
         "train_frames": [frames[0], frames[n_train - 1]] if n_train else [],
         "gap_frames": [frames[n_train], frames[n_train + n_gap - 1]] if n_gap else [],
         "tail_frames": [frames[n_train + n_gap], frames[-1]] if n_tail else [],

@@ -197,16 +197,17 @@ class MatchingConfig:
     color_rounds: int = 2
     color_min_cosine: float = 0.82
     color_reprojection_px: float = 3.0
-    color_min_inliers: int = 15  # the rule chosen on val (bench/results/color_pose_calibration.json)
+    color_min_inliers: int = 110  # the rule chosen on val (bench/results/color_pose_calibration.json)
     # then the winning pose refined against the photo's intensities at the coloured points' projections
     # (m23d_infer.postprocess.photometric): color_direct_levels pyramid levels (the coarsest at 1/2**(levels-1);
     # 0 = off), at most color_direct_iterations Gauss-Newton steps each; the verdict stays the inlier count's
     color_direct_levels: int = 3
     color_direct_iterations: int = 15
     # depth_pose and color_pose together: the RGB-D pose is accepted when the colour pose lies within this RMSE (m)
-    # chosen on val with the coloured ICP on (bench/results/rgbd_color_calibration.json; geometry alone: 0.2,
+    # chosen on val with the coloured ICP on and RedKitchen in its colour camera (bench/results/
+    # rgbd_color_calibration.json; 0.13 under 7-Scenes' one K, rgbd_color_calibration_k585.json; geometry alone: 0.2,
     # bench/results/rgbd_color_calibration_geometric.json)
-    rgbd_color_agreement_m: float = 0.13
+    rgbd_color_agreement_m: float = 0.09
 
     def __post_init__(self) -> None:
         _check_matching(self)

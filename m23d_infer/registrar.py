@@ -459,8 +459,8 @@ class Registrar:
         if cp.num_inliers < m.color_min_inliers:
             reason = (
                 f"only {cp.num_inliers} of {cp.num_matches} image-to-rendering matches fit the colour pose "
-                f"(color_min_inliers {m.color_min_inliers}): the image and the coloured cloud do not seem to show "
-                "the same view"
+                f"(color_min_inliers {m.color_min_inliers}): too few to trust; the pose is returned but may be off, "
+                "or the image and the coloured cloud do not show the same view"
             )
             return cp, False, reason, fields
         return cp, True, "", fields

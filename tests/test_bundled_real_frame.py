@@ -6,7 +6,8 @@ first 50 converted frames: two fragments of 25 frames with five images each), an
 overlap is registered through the public API, from the image alone and, as an RGB-D camera would, with its depth
 (``depth_pose``), also with the cloud's colours (its coloured ICP). The colour pose (``color_pose``) registers the
 photo alone against a fragment of *other* frames coloured by ``m23d data colors`` (no image of the split colours
-any fragment). Skips without ``../shared`` (a user's checkout has none).
+any fragment), on TUM and on RedKitchen (whose photos come from a camera of their own). Skips without ``../shared``
+(a user's checkout has none).
 """
 
 from __future__ import annotations
@@ -62,6 +63,22 @@ def test_color_pose_registers_a_real_val_photo_without_depth(real_val_root):
     outside = [e for e in entries if not e["fragment_frames"][0] <= e["image_frame"] <= e["fragment_frames"][1]]
     entry = max(outside, key=lambda e: e["overlap"])  # a photo of another moment than the fragment's frames
     pair = load_pair(entry, real_val_root)
+    _register_right((entry, pair), {"cloud_colors": pair.cloud_colors, "color_pose": True})
+
+
+def test_color_pose_registers_a_redkitchen_photo_in_its_colour_camera(real_val_root):
+    """A RedKitchen photo (its colour camera's K, the depth warped into it by ``m23d data real``) registers right
+    against a fragment of other frames coloured through that camera. (This pair registers under the depth camera's K
+    too; that the colour camera is the better model is checked in test_realdata.py.)"""
+    from m23d.data.fragment_colors import build_fragment_colors
+    from m23d_infer.dataset import load_pair, read_metadata
+
+    build_fragment_colors(real_val_root, ["train"], progress=False)
+    entries = read_metadata(real_val_root / "metadata" / "train.pkl")
+    outside = [e for e in entries if not e["fragment_frames"][0] <= e["image_frame"] <= e["fragment_frames"][1]]
+    entry = max(outside, key=lambda e: e["overlap"])
+    pair = load_pair(entry, real_val_root)
+    assert pair.K[0, 0] != 585.0  # the colour camera's K, not the depth camera's
     _register_right((entry, pair), {"cloud_colors": pair.cloud_colors, "color_pose": True})
 
 

@@ -19,8 +19,18 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 if not ((SHARED / KITCHEN_DIR / "seq-01").is_dir() and (SHARED / TUM_DIR / "rgb.txt").is_file()):
     pytest.skip(f"the real RGB-D frames are not here ({SHARED} is absent)", allow_module_level=True)
 
-from m23d.data.realdata import KITCHEN, KITCHEN_TAIL, TUM, TUM_K, RealDataConfig, build_real  # noqa: E402
+from m23d.data.realdata import (  # noqa: E402
+    KITCHEN,
+    KITCHEN_TAIL,
+    TUM,
+    TUM_K,
+    RealDataConfig,
+    build_real,
+    convert_kitchen,
+)
 from m23d_infer.dataset import check_files, load_pair, metadata_root, read_metadata  # noqa: E402
+from m23d_infer.io.readers import read_depth  # noqa: E402
+from m23d_infer.metrics import backproject_pixels  # noqa: E402
 
 F = 4  # frames per fragment of the small build
 CFG = RealDataConfig(max_frames=16, frames_per_fragment=F, images_per_fragment=1)
@@ -47,20 +57,71 @@ def test_splits_scenes_and_files(small):
         assert {r["scene_name"] for r in rows} == want
         assert all(r["overlap"] >= CFG.min_overlap and r["image_file"].endswith(".color.jpg") for r in rows)
         check_files(rows, out)
-    # the intrinsics: 7-Scenes' own K, the ROS default for TUM
+    # the intrinsics: RedKitchen's colour camera (its depth warped into it), the ROS default for TUM
     k_tum = np.loadtxt(out / TUM / "camera-intrinsics.txt")
-    assert np.allclose(k_tum, TUM_K) and np.isclose(np.loadtxt(out / KITCHEN / "camera-intrinsics.txt")[0, 0], 585)
+    fx, fy, cx, cy = CFG.kitchen_color_camera
+    k_kitchen = np.loadtxt(out / KITCHEN / "camera-intrinsics.txt")
+    assert np.allclose(k_tum, TUM_K) and np.allclose(k_kitchen, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
     # the tail's frames are recorded frames 24.. (its converted frame 0 is RedKitchen frame 24)
     src = (out / "raw" / KITCHEN_TAIL / "sources.txt").read_text().split("\n")
     assert src[1] == "frame-000000 seq-01/frame-000024"
+
+
+def test_kitchen_depth_warped_into_the_colour_camera(small, tmp_path):
+    """The converted depth shows the source depth's surface through the colour camera's K; without a colour camera
+    (kitchen_color_camera=None) the frames are copied byte for byte under 7-Scenes' one K."""
+    out, _ = small
+    K_src = np.loadtxt(SHARED / KITCHEN_DIR / "camera-intrinsics.txt")
+    K_dst = np.loadtxt(out / KITCHEN / "camera-intrinsics.txt")
+    src = read_depth(SHARED / KITCHEN_DIR / "seq-01" / "frame-000000.depth.png", 1000.0)
+    dst = read_depth(out / "raw" / KITCHEN / "seq-01" / "frame-000000.depth.png", 1000.0)
+    assert (dst > 0).mean() > 0.5 * (src > 0).mean()
+    # each converted pixel's point, projected back into the depth camera, meets the source depth there
+    v, u = np.nonzero(dst > 0)
+    pts = backproject_pixels(np.stack([u, v], 1), dst[v, u], K_dst)
+    us = np.rint(K_src[0, 0] * pts[:, 0] / pts[:, 2] + K_src[0, 2]).astype(int)
+    vs = np.rint(K_src[1, 1] * pts[:, 1] / pts[:, 2] + K_src[1, 2]).astype(int)
+    ok = (us >= 0) & (us < src.shape[1]) & (vs >= 0) & (vs < src.shape[0])
+    assert ok.mean() > 0.99
+    close = np.abs(src[vs[ok], us[ok]] - pts[ok, 2]) < 0.02
+    assert close.mean() > 0.9
+    info = convert_kitchen(
+        SHARED / KITCHEN_DIR,
+        tmp_path,
+        RealDataConfig(max_frames=4, frames_per_fragment=4, val_kitchen=False, kitchen_color_camera=None),
+        progress=False,
+    )
+    assert np.allclose(info["K"], K_src) and not info["depth_warped_to_color_camera"]
+    copied = tmp_path / KITCHEN / "seq-01" / "frame-000000.depth.png"
+    assert copied.read_bytes() == (SHARED / KITCHEN_DIR / "seq-01" / "frame-000000.depth.png").read_bytes()
+
+
+def test_kitchen_colour_camera_is_more_photo_consistent_than_the_depth_camera():
+    """The measurement behind ``RealDataConfig.kitchen_color_camera`` (bench/kitchen_color_camera.py) on a few
+    training frames: one frame's depth points agree better in two frames' photos under the colour camera than under
+    7-Scenes' one K."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from bench.kitchen_color_camera import consistency_cost, frame_pairs
+    from m23d.data.realdata import _kitchen_frames
+    from m23d_infer.io.readers import read_intrinsics
+
+    K_depth = read_intrinsics(SHARED / KITCHEN_DIR / "camera-intrinsics.txt")
+    stems = [SHARED / KITCHEN_DIR / "seq-01" / f"frame-{fr:06d}" for fr in _kitchen_frames(SHARED / KITCHEN_DIR)[:120]]
+    pairs = frame_pairs(stems, gap=5, step=24, points=5000, K_depth=K_depth)
+    fx, _, cx, cy = RealDataConfig().kitchen_color_camera
+    colour = consistency_cost(pairs, fx, cx, cy)
+    depth = consistency_cost(pairs, K_depth[0, 0], K_depth[0, 2], K_depth[1, 2])
+    assert len(pairs) == 5 and colour < 0.8 * depth, (colour, depth)
 
 
 def _depth_consistency(pair, T: np.ndarray, n: int = 300, window: int = 2, seed: int = 0) -> float:
     """Share of n random fragment points, moved by T and projected into the image, whose z agrees with the
     image's depth within max(5 cm, 3 % of z) at some pixel of a (2*window+1)^2 neighbourhood.
 
-    The window allows for 7-Scenes' colour and depth cameras, which are not calibrated to each other (the
-    image and its depth are only about aligned, a few pixels) and for depth edges."""
+    The window allows for 7-Scenes' colour and depth cameras, whose offset the conversion does not model (only
+    the colour camera's K: the image and its depth are aligned within a few pixels) and for depth edges."""
     rng = np.random.default_rng(seed)
     c = pair.cloud @ T[:3, :3].T + T[:3, 3]
     p = c @ pair.K.T

@@ -88,6 +88,21 @@ def test_warp_depth_identity_and_translation():
     assert np.allclose(w[20:28, 34:44], 1.0) and np.allclose(w[10, 34:44], 2.0)
 
 
+def test_warp_depth_into_another_camera():
+    """A wall at 2 m seen with f = 50 and warped into f = 40 (same centre) covers the narrower view's middle."""
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    K_dst = np.array([[40.0, 0, 31.5], [0, 40.0, 23.5], [0, 0, 1]])
+    w = warp_depth(np.full((48, 64), 2.0), K, np.eye(4), K_dst)
+    # the source's pixel centres 0..63 land at 31.5 + (u - 31.5) * 0.8 = 6.3..56.7 in the destination (each on
+    # the pixels within half a pixel: 6..57), its rows 0..47 at 4.7..42.3 (5..42)
+    inside = np.zeros_like(w, bool)
+    inside[5:43, 6:58] = True
+    assert np.allclose(w[inside], 2.0) and np.all(w[~inside] == 0)
+    # the same camera as K_dst = None
+    wall = np.full((48, 64), 2.0)
+    assert np.array_equal(warp_depth(wall, K, np.eye(4), K), warp_depth(wall, K, np.eye(4)))
+
+
 def test_kitchen_layout_whole_fragments_with_a_gap():
     cfg = RealDataConfig()
     assert kitchen_layout(500, cfg) == (375, 25, 100)  # train 15 fragments, gap 1, tail 4 (20 %)

@@ -5,7 +5,9 @@ Input (real 7-Scenes, or ``m23d data synth`` output)::
     RAW/<scene>/seq-XX/frame-NNNNNN.{color.png,depth.png,pose.txt}   pose = camera-to-world 4x4
                                                   (colour may be .color.jpg instead; copied as is)
     RAW/<scene>/TrainSplit.txt, TestSplit.txt                        "sequence1" ... lines
-    RAW/<scene>/camera-intrinsics.txt (or RAW/camera-intrinsics.txt)  3x3 K (or fx fy cx cy)
+    RAW/<scene>/camera-intrinsics.txt (or RAW/camera-intrinsics.txt)  3x3 K (or fx fy cx cy) of the colour
+                                                  images and of the depth registered to them (raw 7-Scenes'
+                                                  depth is not: ``m23d data real`` warps it into the photos' camera)
 
 Output::
 
@@ -212,8 +214,9 @@ def scan_raw(raw: str | Path, scene_splits: dict[str, str] | None = None) -> lis
             kf = raw / INTRINSICS_FILE
         if not kf.is_file():
             raise DataError(
-                f"expected {sd / INTRINSICS_FILE} (3x3 K or 'fx fy cx cy'; for real 7-Scenes write "
-                f"'585 585 320 240' there or in {raw / INTRINSICS_FILE})"
+                f"expected {sd / INTRINSICS_FILE} (3x3 K or 'fx fy cx cy', there or in {raw / INTRINSICS_FILE}; "
+                "one K for colour and depth: 7-Scenes' depth (585 585 320 240) is not registered to its photos "
+                "(525 525 320 240), `m23d data real` warps it)"
             )
         try:
             K = read_intrinsics(kf)

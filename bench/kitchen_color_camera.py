@@ -24,12 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from m23d_infer.dataset import read_color
+from m23d_infer.dataset import DEPTH_SCALE, read_color
 from m23d_infer.io.readers import read_depth, read_intrinsics
 from m23d_infer.metrics import backproject_pixels
 from m23d_infer.postprocess.photometric import _sample
-
-MM = 1000.0
 
 
 def grey(path: Path) -> np.ndarray:
@@ -44,7 +42,7 @@ def frame_pairs(stems: list[Path], gap: int, step: int, points: int, K_depth: np
     out = []
     for i in range(0, len(stems) - gap, step):
         sa, sb = stems[i], stems[i + gap]
-        depth = read_depth(f"{sa}.depth.png", MM)
+        depth = read_depth(f"{sa}.depth.png", DEPTH_SCALE)
         v, u = np.nonzero(depth > 0)
         pick = rng.choice(len(u), min(points, len(u)), replace=False)
         X = backproject_pixels(np.stack([u[pick], v[pick]], 1), depth[v[pick], u[pick]], K_depth)

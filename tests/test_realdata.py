@@ -100,9 +100,6 @@ def test_kitchen_colour_camera_is_more_photo_consistent_than_the_depth_camera():
     """The measurement behind ``RealDataConfig.kitchen_color_camera`` (bench/kitchen_color_camera.py) on a few
     training frames: one frame's depth points agree better in two frames' photos under the colour camera than under
     7-Scenes' one K."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from bench.kitchen_color_camera import consistency_cost, frame_pairs
     from m23d.data.realdata import _kitchen_frames
     from m23d_infer.io.readers import read_intrinsics
